@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sfmaudit.train.fit import FitConfig, Trainer, presence
-from sfmaudit.train.nets import FULL, InversionNet, in_channels
+from sfmaudit.train.fit import FitConfig, Trainer, build_net, presence
+from sfmaudit.train.nets import FULL, in_channels
 from sfmaudit.train.samples import draw_batch
 from sfmaudit.train.scene import load_scene
 
@@ -51,7 +51,7 @@ def time_net(cfg: FitConfig, steps: int, device: str) -> tuple[float, float]:
     """Median and min seconds of `steps` timed steps after one warm-up."""
     coarse = None
     if cfg.net == "refine":
-        coarse = InversionNet("coarse", cfg.attrs, cfg.width, cfg.shared)
+        coarse = build_net(replace(cfg, net="coarse"))
     trainer = Trainer(cfg, Path("."), Path("."), device, coarse=coarse)
     times = []
     for i in range(steps + 1):

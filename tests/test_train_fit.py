@@ -14,8 +14,10 @@ from click.testing import CliRunner
 from conftest import EXAMPLE
 
 from sfmaudit.cli import main
+from sfmaudit.scores import score
 from sfmaudit.train.export import PARITY_TOL, Exported, example_input, sha256
-from sfmaudit.train.fit import FitConfig, Trainer, load_checkpoint, presence
+from sfmaudit.train.fit import FitConfig, Trainer, config_from_dict, load_checkpoint, presence
+from sfmaudit.train.losses import ssim_loss
 from sfmaudit.train.nets import (
     VARIANTS,
     Discriminator,
@@ -23,6 +25,7 @@ from sfmaudit.train.nets import (
     expand_variant,
     in_channels,
     normalise_depth,
+    pull_push,
 )
 from sfmaudit.train.samples import draw_batch
 
@@ -82,6 +85,48 @@ def test_depth_is_normalised_by_its_mean_inside_the_net():
     model = InversionNet("coarse", ("z",), width=1 / 16).eval()
     # SfM scale is arbitrary: scaling every depth changes nothing.
     torch.testing.assert_close(model(x), model(x * 37.5))
+
+
+def test_pull_push_keeps_known_pixels_and_fills_every_other():
+    rng = np.random.default_rng(0)
+    weight = torch.from_numpy((rng.random((1, 1, 64, 128)) < 0.03).astype(np.float32))
+    values = torch.from_numpy(rng.random((1, 3, 64, 128)).astype(np.float32))
+    fill = pull_push(values, weight, 6)
+    known = weight.bool().expand_as(values)
+    torch.testing.assert_close(fill[known], values[known])
+    assert fill.min() >= values.min() and fill.max() <= values.max()  # convex blends only
+    # A constant field is filled with that constant everywhere, however sparse.
+    flat = pull_push(torch.full_like(values, 0.25), weight, 6)
+    torch.testing.assert_close(flat, torch.full_like(values, 0.25))
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_coarse_net_with_fills_starts_from_the_colour_fill(variant):
+    attrs = VARIANTS[variant]
+    model = InversionNet("coarse", attrs, width=1 / 16, fill=True).eval()
+    x = torch.from_numpy(example_input(attrs, 64, 64))
+    out = model(x)
+    valid = x[0, 0] > 0
+    if "C" in attrs:  # colours at the points come through (up to the tanh clamp)
+        assert (out[0][:, valid] - x[0, -3:][:, valid]).abs().max() < 0.02
+    else:  # no colour: flat grey
+        assert out.abs().max() == 0
+
+
+def test_ssim_loss_is_one_minus_the_audits_ssim():
+    rng = np.random.default_rng(3)
+    a = rng.random((48, 40, 3)).astype(np.float32)
+    b = np.clip(a + rng.normal(0, 0.2, a.shape), 0, 1).astype(np.float32)
+    as_net = lambda im: torch.from_numpy(im).permute(2, 0, 1)[None] * 2 - 1  # noqa: E731
+    loss = ssim_loss(as_net(a), as_net(b)).item()
+    assert loss == pytest.approx(1 - score(a, b).ssim, abs=1e-5)
+    assert ssim_loss(as_net(a), as_net(a)).item() == pytest.approx(0, abs=1e-6)
+
+
+def test_checkpoints_from_before_fills_load_without_them():
+    cfg = config_from_dict({"net": "coarse", "attrs": ["z", "C"], "shared": False})
+    assert (cfg.fill, cfg.embed, cfg.ssim) == (False, 0, 0.0)
+    assert FitConfig().fill and FitConfig().embed  # new runs get them
 
 
 def test_shared_net_expands_a_variant_with_presence_flags():

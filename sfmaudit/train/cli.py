@@ -179,7 +179,14 @@ def labels(cache_dir, scenes, size, seed, as_json):
     help="CoarseNet checkpoint whose output RefineNet refines.",
 )
 @click.option("--perceptual", default=1.0, show_default=True, help="Perceptual loss weight.")
+@click.option("--ssim", default=1.0, show_default=True, help="1 - SSIM loss weight.")
 @click.option("--adversarial", default=0.01, show_default=True, help="GAN loss weight.")
+@click.option(
+    "--no-fill", is_flag=True, help="No pull-push depth/colour fills as input (older nets)."
+)
+@click.option(
+    "--embed", default=16, show_default=True, help="Filled descriptor code channels (0: none)."
+)
 @click.option("--no-balance", is_flag=True, help="visib: plain BCE, not class-balanced.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
@@ -212,13 +219,15 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
         if last.exists():
             raise click.UsageError(f"{last} exists: pass --resume or another RUN_DIR")
         train, val = split_scenes(cache_dir, _names(o["train_scenes"]), _names(o["val_scenes"]))
-        same = "net size width batch steps lr seed val_every val_images ckpt_every perceptual"
+        same = "net size width batch steps lr seed val_every val_images ckpt_every perceptual ssim"
         cfg = FitConfig(
             **{k: o[k] for k in (*same.split(), "adversarial")},
             attrs=FULL if o["attrs"] == "all" else parse_attrs(o["attrs"]),
             shared=o["attrs"] == "all",
             balance=not o["no_balance"],
             bf16=not o["no_bf16"],
+            fill=not o["no_fill"],
+            embed=o["embed"],
             train_scenes=train,
             val_scenes=val,
             coarse=str(o["coarse"]) if o["coarse"] else None,

@@ -132,6 +132,8 @@ def manifest_entry(cfg: FitConfig, state: dict, variant: str, path: Path, diff: 
             "width": cfg.width,
             "batch": cfg.batch,
             "shared": cfg.shared,
+            "fill": cfg.fill,
+            "embed": cfg.embed,
             "seed": cfg.seed,
         },
         "validation": validation,

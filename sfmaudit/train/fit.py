@@ -16,7 +16,7 @@ import torch
 
 from ..errors import InputError
 from ..scores import score
-from .losses import Perceptual, adversarial, masked_bce
+from .losses import Perceptual, adversarial, masked_bce, ssim_loss
 from .nets import FULL, VARIANTS, Discriminator, InversionNet, in_channels, variant_key
 from .samples import (
     ATTRIBUTES,
@@ -51,10 +51,13 @@ class FitConfig:
     val_images: int = 6  # per validation scene
     ckpt_every: int = 200
     perceptual: float = 1.0
+    ssim: float = 1.0  # weight of 1 - SSIM, the audit's own measure
     adversarial: float = 0.01
     drop_occluded: bool = True  # coarse/refine input without label-occluded points
     balance: bool = True  # visib: weigh visible and occluded labels equally
     bf16: bool = True
+    fill: bool = True  # pull-push fills of depth and colour as input; CoarseNet refines them
+    embed: int = 16  # channels of the pull-push filled descriptor code (with `fill`; 0: none)
     train_scenes: tuple[str, ...] = ()
     val_scenes: tuple[str, ...] = ()
     coarse: str | None = None  # coarse checkpoint feeding RefineNet
@@ -71,6 +74,11 @@ class State:
 
     step: int = 0
     history: list[dict] = field(default_factory=list)
+
+
+def build_net(cfg: FitConfig) -> InversionNet:
+    """The (untrained) net `cfg` describes."""
+    return InversionNet(cfg.net, cfg.attrs, cfg.width, cfg.shared, cfg.fill, cfg.embed)
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -128,7 +136,7 @@ class Trainer:
         self.cfg, self.cache, self.out = cfg, cache, out
         self.device = pick_device(device)
         torch.manual_seed(cfg.seed)
-        self.model = self._to(InversionNet(cfg.net, cfg.attrs, cfg.width, cfg.shared))
+        self.model = self._to(build_net(cfg))
         self.opt = torch.optim.Adam(self.model.parameters(), cfg.lr)
         self.disc = self.disc_opt = self.coarse = None
         if cfg.net == "refine":
@@ -136,7 +144,7 @@ class Trainer:
             self.disc = self._to(Discriminator(cin, cfg.width))
             self.disc_opt = torch.optim.Adam(self.disc.parameters(), cfg.lr)
             self.coarse = self._to(coarse).eval() if coarse else self._load_coarse(cfg)
-        self.perceptual = self._to(Perceptual()) if cfg.net != "visib" else None
+        self.perceptual = self._to(Perceptual()) if cfg.net != "visib" and cfg.perceptual else None
         self.state = State()
         self.train_scenes = [load_scene(cache / s) for s in cfg.train_scenes]
         self.val_samples = self._validation_samples([load_scene(cache / s) for s in cfg.val_scenes])
@@ -191,9 +199,13 @@ class Trainer:
             bce = masked_bce(pred, labels, self.cfg.balance)
             return bce, {"bce": bce.item()}
         l1 = (pred.float() - target).abs().mean()
-        perc = self.perceptual(pred, target)
-        total = l1 + self.cfg.perceptual * perc
-        parts = {"l1": l1.item(), "perceptual": perc.item()}
+        dssim = ssim_loss(pred, target)
+        total = l1 + self.cfg.ssim * dssim
+        parts = {"l1": l1.item(), "dssim": dssim.item()}
+        if self.cfg.perceptual:  # weight 0: skip the EfficientNet passes, not just scale them
+            perc = self.perceptual(pred, target)
+            total = total + self.cfg.perceptual * perc
+            parts["perceptual"] = perc.item()
         if self.disc is not None:
             adv = adversarial(self.disc(x, pred), real=True)
             total = total + self.cfg.adversarial * adv
@@ -374,7 +386,7 @@ def load_checkpoint(path: Path) -> tuple[InversionNet, FitConfig, dict]:
         raise InputError(path, "no such checkpoint")
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     cfg = config_from_dict(ckpt["config"])
-    model = InversionNet(cfg.net, cfg.attrs, cfg.width, cfg.shared)
+    model = build_net(cfg)
     model.load_state_dict(_float32(ckpt["model"]))
     return model.eval(), cfg, ckpt["state"]
 
@@ -382,4 +394,5 @@ def load_checkpoint(path: Path) -> tuple[InversionNet, FitConfig, dict]:
 def config_from_dict(d: dict) -> FitConfig:
     """FitConfig from its stored dict (tuples come back as lists)."""
     tuples = {k: tuple(v) for k, v in d.items() if isinstance(v, list)}
-    return replace(FitConfig(), **(d | tuples))
+    legacy = {"fill": False, "embed": 0, "ssim": 0.0}  # checkpoints from before these options
+    return replace(FitConfig(), **(legacy | d | tuples))

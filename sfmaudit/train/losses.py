@@ -1,4 +1,4 @@
-"""Losses: L1 + perceptual (ImageNet EfficientNet-Lite0, early blocks) + adversarial; BCE."""
+"""Losses: L1 + SSIM + perceptual (ImageNet EfficientNet-Lite0) + adversarial; BCE."""
 
 from __future__ import annotations
 
@@ -64,6 +64,23 @@ def _unit_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean over pixels of the squared distance between channel-normalised features."""
     a, b = F.normalize(a.float(), dim=1, eps=1e-6), F.normalize(b.float(), dim=1, eps=1e-6)
     return (a - b).pow(2).sum(1).mean()
+
+
+def ssim_loss(pred: torch.Tensor, target: torch.Tensor, win: int = 7) -> torch.Tensor:
+    """1 - SSIM of images in [-1, 1], as `scores.score` measures it (skimage's defaults).
+
+    The audit gates on SSIM, so the attacker optimises it directly: a 7×7 uniform window,
+    sample covariances, K1 = 0.01, K2 = 0.03 on [0, 1], averaged over valid windows and channels.
+    """
+    x, y = (pred.float() + 1) / 2, (target.float() + 1) / 2
+    mean = lambda t: F.avg_pool2d(t, win, 1)  # noqa: E731
+    mx, my = mean(x), mean(y)
+    cov = win * win / (win * win - 1)
+    vx, vy = cov * (mean(x * x) - mx * mx), cov * (mean(y * y) - my * my)
+    vxy = cov * (mean(x * y) - mx * my)
+    c1, c2 = 0.01**2, 0.03**2
+    ssim = ((2 * mx * my + c1) * (2 * vxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
+    return 1 - ssim.mean()
 
 
 def masked_bce(logits: torch.Tensor, labels: torch.Tensor, balance: bool = False) -> torch.Tensor:

@@ -16,6 +16,8 @@ ENCODER = (256, 256, 256, 512, 512, 512)
 DECODER = (512, 512, 512, 256, 256, 256)
 HEAD = (128, 64, 32)
 SIZE_MULTIPLE = 2 ** len(ENCODER)
+FILL_LEVELS = len(ENCODER)  # pull-push pyramid depth: 1/64 scale, as coarse as the encoder
+FILL_CHANNELS = 4  # dense depth + dense colour
 ATTR_CHANNELS = {"z": 1, "D": 128, "C": 3}
 VARIANTS = {"z": ("z",), "zC": ("z", "C"), "zD": ("z", "D"), "zDC": ("z", "D", "C")}
 FULL = ("z", "D", "C")
@@ -61,6 +63,33 @@ def normalise_depth(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([z / mean.clamp_min(1e-6), x[:, 1:]], 1)
 
 
+def pull_push(values: torch.Tensor, weight: torch.Tensor, levels: int) -> torch.Tensor:
+    """Dense fill of sparse `values` (B, C, H, W) known where `weight` (B, 1, H, W) is 1.
+
+    Gortler et al.'s pull-push: pool weighted sums to coarser levels (weights capped at 1), then
+    blend each level's mean with the upsampled coarser fill by its weight. Every pixel gets the
+    nearby points' average, a cheap in-graph stand-in for the interpolation baseline.
+    """
+    sums, weights = [values * weight], [weight]
+    for _ in range(levels):
+        w = F.avg_pool2d(weights[-1], 2) * 4
+        sums.append(F.avg_pool2d(sums[-1], 2) * 4 / w.clamp_min(1.0))
+        weights.append(w.clamp(max=1.0))
+    fill = sums[-1] / weights[-1].clamp_min(1e-6)
+    for total, w in zip(sums[-2::-1], weights[-2::-1], strict=True):
+        up = F.interpolate(fill, scale_factor=2.0, mode="bilinear", align_corners=False)
+        fill = total + (1 - w) * up  # `total` already holds w * mean
+    return fill
+
+
+def dense_inputs(x: torch.Tensor) -> torch.Tensor:
+    """(B, 4, H, W) pull-push fills of `x` = normalised depth + colour in [-1, 1] (0 if absent)."""
+    valid = (x[:, :1] > 0).to(x.dtype)
+    colour = (x[:, -3:] + 1) / 2 * valid  # [0, 1] at points; absent colour (shared: 0) stays 0
+    depth = pull_push(x[:, :1], valid, FILL_LEVELS)
+    return torch.cat([depth, pull_push(colour, valid, FILL_LEVELS) * 2 - 1], 1)
+
+
 class UNet(nn.Module):
     """The paper's U-Net at a width multiplier; `out` is "tanh" (images) or "logit"."""
 
@@ -102,18 +131,37 @@ class InversionNet(nn.Module):
     an absent attribute's channels are zero, which no present value maps to at an empty pixel.
     """
 
-    def __init__(self, net: str, attrs: tuple[str, ...], width: float = 1.0, shared: bool = False):
+    def __init__(
+        self,
+        net: str,
+        attrs: tuple[str, ...],
+        width: float = 1.0,
+        shared: bool = False,
+        fill: bool = False,
+        embed: int = 0,
+    ):
         super().__init__()
         self.net, self.attrs, self.width, self.shared = net, tuple(attrs), width, shared
+        self.fill = fill  # add pull-push fills as input; CoarseNet then refines the colour fill
         cin = in_channels(FULL) + 2 if shared else in_channels(self.attrs)
-        cin += 3 if net == "refine" else 0
+        cin += (3 if net == "refine" else 0) + (FILL_CHANNELS if fill else 0)
+        # A learned per-point code of the descriptor, pull-push filled like the colour, so
+        # every pixel sees its neighbours' appearance, not 95 % zeros.
+        self.embed = None
+        if fill and embed and (shared or "D" in self.attrs):
+            self.embed = nn.Sequential(nn.Conv2d(128, embed, 1), nn.ReLU())
+            cin += embed
+        self.residual = fill and net == "coarse"
         self.unet = UNet(
             cin,
             1 if net == "visib" else 3,
             width,
             leaky=net == "refine",
-            out="logit" if net == "visib" else "tanh",
+            out="logit" if net == "visib" or self.residual else "tanh",
         )
+        if self.residual:  # zero last conv: training starts exactly at the fill
+            nn.init.zeros_(self.unet.head[-1].weight)
+            nn.init.zeros_(self.unet.head[-1].bias)
 
     def forward(
         self,
@@ -134,9 +182,27 @@ class InversionNet(nn.Module):
                 1,
             )
             x = torch.cat([x * mask, flags.expand(-1, -1, *x.shape[2:])], 1)
+        dense = None
+        if self.fill:
+            if self.shared or "C" in self.attrs:
+                colour = x[:, 129:132] if self.shared else x[:, -3:]
+            else:
+                colour = torch.zeros_like(x[:, :1]).expand(-1, 3, -1, -1)
+            dense = dense_inputs(torch.cat([x[:, :1], colour], 1))
+            x = torch.cat([x, dense], 1)
+            if self.embed is not None:
+                valid = (x[:, :1] > 0).to(x.dtype)
+                if self.shared:
+                    valid = valid * flags[:, :1]  # no descriptors: no code
+                code = self.embed(x[:, 1:129]) * valid
+                x = torch.cat([x, pull_push(code, valid, FILL_LEVELS)], 1)
         if self.net == "refine":
             x = torch.cat([x, coarse], 1)
-        return self.unet(x)
+        y = self.unet(x)
+        if self.residual:  # start from the colour fill (zero, i.e. grey, without colour)
+            base = dense[:, 1:].clamp(-0.99, 0.99)
+            return torch.tanh(y + 0.5 * torch.log((1 + base) / (1 - base)))  # ONNX 17: no atanh
+        return y
 
 
 def expand_variant(
