@@ -16,7 +16,14 @@ from conftest import EXAMPLE
 from sfmaudit.cli import main
 from sfmaudit.scores import score
 from sfmaudit.train.export import PARITY_TOL, Exported, example_input, sha256
-from sfmaudit.train.fit import FitConfig, Trainer, config_from_dict, load_checkpoint, presence
+from sfmaudit.train.fit import (
+    FitConfig,
+    Trainer,
+    config_from_dict,
+    learning_rate,
+    load_checkpoint,
+    presence,
+)
 from sfmaudit.train.losses import ssim_loss
 from sfmaudit.train.nets import (
     VARIANTS,
@@ -29,6 +36,7 @@ from sfmaudit.train.nets import (
 )
 from sfmaudit.train.samples import draw_batch
 
+FULL_ATTRS = ("z", "D", "C")
 TINY = {"size": 64, "width": 1 / 16, "batch": 4, "val_every": 4, "ckpt_every": 4, "val_images": 2}
 
 
@@ -111,6 +119,20 @@ def test_coarse_net_with_fills_starts_from_the_colour_fill(variant):
         assert (out[0][:, valid] - x[0, -3:][:, valid]).abs().max() < 0.02
     else:  # no colour: flat grey
         assert out.abs().max() == 0
+
+
+def test_refine_net_with_fills_starts_from_the_coarse_image():
+    x = torch.from_numpy(example_input(FULL_ATTRS, 64, 64))
+    coarse = torch.tanh(torch.randn(1, 3, 64, 64))
+    model = InversionNet("refine", FULL_ATTRS, width=1 / 16, fill=True, embed=4).eval()
+    torch.testing.assert_close(model(x, coarse), coarse.clamp(-0.99, 0.99), atol=1e-5, rtol=0)
+
+
+def test_learning_rate_is_constant_then_cosine_decays_to_zero():
+    cfg = FitConfig(lr=2e-3, steps=300, decay_start=100)
+    rates = [learning_rate(cfg, s) for s in (0, 99, 100, 200, 300)]
+    assert rates[:3] == [2e-3] * 3 and rates[3] == pytest.approx(1e-3) and rates[4] == 0
+    assert learning_rate(FitConfig(lr=1e-3), 10**6) == 1e-3
 
 
 def test_ssim_loss_is_one_minus_the_audits_ssim():

@@ -196,6 +196,11 @@ def labels(cache_dir, scenes, size, seed, as_json):
     type=int,
     help="torch CPU threads (default: all; on a busy machine fewer can be faster).",
 )
+@click.option(
+    "--decay-start",
+    type=int,
+    help="Cosine-decay the learning rate to 0 from this step to --steps (also with --resume).",
+)
 @click.option("--resume", is_flag=True, help="Continue RUN_DIR/last.pt (to --steps).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def fit(cache_dir: Path, run_dir: Path, **o) -> None:
@@ -215,6 +220,8 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
             raise click.UsageError(f"--resume: no {last}")
         cfg = config_from_dict(torch.load(last, map_location="cpu", weights_only=False)["config"])
         cfg = dataclasses.replace(cfg, steps=o["steps"])
+        if o["decay_start"] is not None:
+            cfg = dataclasses.replace(cfg, decay_start=o["decay_start"])
     else:
         if last.exists():
             raise click.UsageError(f"{last} exists: pass --resume or another RUN_DIR")
@@ -227,6 +234,7 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
             balance=not o["no_balance"],
             bf16=not o["no_bf16"],
             fill=not o["no_fill"],
+            decay_start=o["decay_start"],
             embed=o["embed"],
             train_scenes=train,
             val_scenes=val,

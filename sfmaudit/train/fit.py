@@ -7,6 +7,7 @@ is reproducible and a resumed run replays the same batches it would have seen.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -46,6 +47,7 @@ class FitConfig:
     batch: int = 4
     steps: int = 1000
     lr: float = 1e-4
+    decay_start: int | None = None  # from this step, cosine decay of lr to 0 at `steps`
     seed: int = 0
     val_every: int = 200
     val_images: int = 6  # per validation scene
@@ -79,6 +81,14 @@ class State:
 def build_net(cfg: FitConfig) -> InversionNet:
     """The (untrained) net `cfg` describes."""
     return InversionNet(cfg.net, cfg.attrs, cfg.width, cfg.shared, cfg.fill, cfg.embed)
+
+
+def learning_rate(cfg: FitConfig, step: int) -> float:
+    """`cfg.lr`, cosine-decayed towards 0 over [decay_start, steps] when decay_start is set."""
+    if cfg.decay_start is None or step < cfg.decay_start:
+        return cfg.lr
+    span = max(1, cfg.steps - cfg.decay_start)
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - cfg.decay_start) / span)))
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -215,6 +225,9 @@ class Trainer:
     def train_step(self, step: int) -> dict[str, float]:
         """One optimisation step on batch `step`."""
         cfg = self.cfg
+        for opt in (self.opt, self.disc_opt):
+            for group in opt.param_groups if opt else ():
+                group["lr"] = learning_rate(cfg, step)
         samples = draw_batch(self.train_scenes, cfg.spec, cfg.seed, step, cfg.batch)
         flags = presence(cfg.seed, step, cfg.batch) if cfg.shared else None
         return self.optimise(*self.tensors(samples, flags))

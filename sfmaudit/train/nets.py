@@ -142,7 +142,7 @@ class InversionNet(nn.Module):
     ):
         super().__init__()
         self.net, self.attrs, self.width, self.shared = net, tuple(attrs), width, shared
-        self.fill = fill  # add pull-push fills as input; CoarseNet then refines the colour fill
+        self.fill = fill  # add pull-push fills as input
         cin = in_channels(FULL) + 2 if shared else in_channels(self.attrs)
         cin += (3 if net == "refine" else 0) + (FILL_CHANNELS if fill else 0)
         # A learned per-point code of the descriptor, pull-push filled like the colour, so
@@ -151,7 +151,8 @@ class InversionNet(nn.Module):
         if fill and embed and (shared or "D" in self.attrs):
             self.embed = nn.Sequential(nn.Conv2d(128, embed, 1), nn.ReLU())
             cin += embed
-        self.residual = fill and net == "coarse"
+        # With fills, CoarseNet refines the colour fill and RefineNet the coarse image.
+        self.residual = fill and net in ("coarse", "refine")
         self.unet = UNet(
             cin,
             1 if net == "visib" else 3,
@@ -159,7 +160,7 @@ class InversionNet(nn.Module):
             leaky=net == "refine",
             out="logit" if net == "visib" or self.residual else "tanh",
         )
-        if self.residual:  # zero last conv: training starts exactly at the fill
+        if self.residual:  # zero last conv: training starts exactly at the fill / coarse image
             nn.init.zeros_(self.unet.head[-1].weight)
             nn.init.zeros_(self.unet.head[-1].bias)
 
@@ -199,8 +200,8 @@ class InversionNet(nn.Module):
         if self.net == "refine":
             x = torch.cat([x, coarse], 1)
         y = self.unet(x)
-        if self.residual:  # start from the colour fill (zero, i.e. grey, without colour)
-            base = dense[:, 1:].clamp(-0.99, 0.99)
+        if self.residual:  # start from the colour fill (grey without colour) or coarse image
+            base = (coarse if self.net == "refine" else dense[:, 1:]).clamp(-0.99, 0.99)
             return torch.tanh(y + 0.5 * torch.log((1 + base) / (1 - base)))  # ONNX 17: no atanh
         return y
 
