@@ -351,3 +351,19 @@ def test_a_compact_checkpoint_resumes_training_where_it_stopped(cache, tmp_path)
     resumed.restore(small)
     assert resumed.state.step == 2
     assert resumed.fit(progress=False).step == 3
+
+
+def test_single_photos_replace_about_their_share_of_each_batch(cache, tmp_path):
+    import cv2
+    from skimage import data
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cv2.imwrite(str(photos / "coffee.jpg"), data.coffee()[..., ::-1])
+    cfg = _cfg(single=str(photos), single_fraction=0.5, batch=8)
+    trainer = Trainer(cfg, cache, tmp_path / "run")
+    drawn = [s.scene for step in range(4) for s in trainer.draw(step)]
+    assert 8 <= drawn.count("single") <= 24 and drawn.count("room") >= 8
+    again = [s.scene for step in range(4) for s in trainer.draw(step)]
+    assert again == drawn  # seeded
+    assert trainer.train_step(0)["loss"] > 0

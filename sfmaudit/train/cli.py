@@ -187,6 +187,12 @@ def labels(cache_dir, scenes, size, seed, as_json):
 @click.option(
     "--embed", default=16, show_default=True, help="Filled descriptor code channels (0: none)."
 )
+@click.option(
+    "--single",
+    type=click.Path(path_type=Path, file_okay=False, exists=True),
+    help="Folder of single photos mixed into training (SIFT inversion, e.g. BSDS500).",
+)
+@click.option("--single-fraction", default=0.5, show_default=True, help="Their batch share.")
 @click.option("--no-balance", is_flag=True, help="visib: plain BCE, not class-balanced.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
@@ -235,6 +241,8 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
             bf16=not o["no_bf16"],
             fill=not o["no_fill"],
             decay_start=o["decay_start"],
+            single=str(o["single"].resolve()) if o["single"] else None,
+            single_fraction=o["single_fraction"],
             embed=o["embed"],
             train_scenes=train,
             val_scenes=val,

@@ -30,6 +30,9 @@ from .samples import (
     sample_rng,
 )
 from .scene import TrainScene, list_scenes, load_scene
+from .single import load_singles, single_sample
+
+SINGLE = 3  # the random stream of single-photo draws (samples.py holds 0-2)
 
 NETS = ("visib", "coarse", "refine")
 
@@ -60,6 +63,8 @@ class FitConfig:
     bf16: bool = True
     fill: bool = True  # pull-push fills of depth and colour as input; CoarseNet refines them
     embed: int = 16  # channels of the pull-push filled descriptor code (with `fill`; 0: none)
+    single: str | None = None  # folder of single photos mixed into training (SIFT inversion)
+    single_fraction: float = 0.5  # share of the batch drawn from `single`
     train_scenes: tuple[str, ...] = ()
     val_scenes: tuple[str, ...] = ()
     coarse: str | None = None  # coarse checkpoint feeding RefineNet
@@ -157,6 +162,7 @@ class Trainer:
         self.perceptual = self._to(Perceptual()) if cfg.net != "visib" and cfg.perceptual else None
         self.state = State()
         self.train_scenes = [load_scene(cache / s) for s in cfg.train_scenes]
+        self.singles = load_singles(Path(cfg.single), cache) if cfg.single else []
         self.val_samples = self._validation_samples([load_scene(cache / s) for s in cfg.val_scenes])
 
     def _to(self, module: torch.nn.Module) -> torch.nn.Module:
@@ -228,9 +234,19 @@ class Trainer:
         for opt in (self.opt, self.disc_opt):
             for group in opt.param_groups if opt else ():
                 group["lr"] = learning_rate(cfg, step)
-        samples = draw_batch(self.train_scenes, cfg.spec, cfg.seed, step, cfg.batch)
         flags = presence(cfg.seed, step, cfg.batch) if cfg.shared else None
-        return self.optimise(*self.tensors(samples, flags))
+        return self.optimise(*self.tensors(self.draw(step), flags))
+
+    def draw(self, step: int) -> list[Sample]:
+        """Batch `step`: SfM samples, each replaced by a single-photo one at `single_fraction`."""
+        cfg = self.cfg
+        samples = draw_batch(self.train_scenes, cfg.spec, cfg.seed, step, cfg.batch)
+        for b in range(cfg.batch if self.singles else 0):
+            rng = sample_rng(cfg.seed, step, b, SINGLE)
+            if rng.random() < cfg.single_fraction:
+                k = int(rng.integers(len(self.singles)))
+                samples[b] = single_sample(self.singles[k], k, cfg.spec, rng)
+        return samples
 
     def optimise(self, x, coarse, target, labels, present) -> dict[str, float]:
         """Discriminator (refine) and net updates on one batch of device tensors."""

@@ -104,14 +104,19 @@ def visibility_labels(
 
 
 def random_crop(scene: TrainScene, image_id: int, spec: SampleSpec, rng) -> Crop:
-    """The paper's augmentation: random short side from `spec.scales`, random window, flip."""
+    """The paper's augmentation for a registered image (see `random_window`)."""
     camera = scene.sfm.cameras[scene.sfm.images[image_id].camera_id]
+    return random_window(camera.width, camera.height, spec, rng)
+
+
+def random_window(width: int, height: int, spec: SampleSpec, rng) -> Crop:
+    """Random short side from `spec.scales`, random `size²` window, random horizontal flip."""
     short = int(round(spec.size * spec.scales[rng.integers(len(spec.scales))]))
-    probe = Crop.window(camera.width, camera.height, short, spec.size, 0, 0)
+    probe = Crop.window(width, height, short, spec.size, 0, 0)
     x0 = int(rng.integers(probe.resized_w - spec.size + 1))
     y0 = int(rng.integers(probe.resized_h - spec.size + 1))
     flip = bool(spec.flip and rng.random() < 0.5)
-    return Crop.window(camera.width, camera.height, short, spec.size, x0, y0, flip)
+    return Crop.window(width, height, short, spec.size, x0, y0, flip)
 
 
 def centre_crop(scene: TrainScene, image_id: int, spec: SampleSpec) -> Crop:
