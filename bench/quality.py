@@ -50,6 +50,7 @@ from sfmaudit.cascade import (  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.render import render  # noqa: E402
 from sfmaudit.scan import (  # noqa: E402
+    VISIB_THRESHOLD,
     Attack,
     CameraResult,
     View,
@@ -70,7 +71,6 @@ FRACTIONS = (0.2, 0.6, 1.0)
 VARIANTS = (("z",), ("z", "C"), ("z", "D"), ("z", "D", "C"))  # the paper's Table 4 inputs
 METHODS = ("interpolation", "coarse", "cascade")
 VISIBILITIES = ("none", "sparse", "net")
-VISIB_THRESHOLD = 0.5  # scan's default --visib-threshold
 SSIM_TARGET = 0.45
 # Pittaluga et al. 2019, Table 4 (MegaDepth, 100 % of the points): variant -> (MAE, SSIM).
 PAPER = {"z": (0.253, 0.250), "zC": (0.202, 0.403), "zD": (0.221, 0.438), "zDC": (0.195, 0.448)}

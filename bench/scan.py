@@ -160,17 +160,7 @@ def time_map(
         select_s = time.perf_counter() - start
         cascade = None
         if models is not None:
-            cascade = make_attack(
-                sfm,
-                manifest,
-                cache,
-                attrs=None,
-                visibility=None,
-                threshold=0.5,
-                refine=True,
-                size=size,
-                models_dir=models,
-            )
+            cascade = make_attack(sfm, manifest, cache, size=size, models_dir=models)
         fallback = Attack(sfm.attributes, "sparse")
         rng = np.random.default_rng(0)
         for label, attack in (("cascade", cascade), ("interpolation", fallback)):

@@ -135,16 +135,8 @@ def make_gallery(
     with open_source(EXAMPLE, progress=False) as source:
         sfm = load_map(source, seed)
         attack = make_attack(
-            sfm,
-            load_manifest(models_dir),
-            SessionCache(threads),
-            attrs=None,
-            visibility=None,
-            threshold=0.5,
-            refine=True,
-            size=size,
-            models_dir=models_dir,
-        )
+            sfm, load_manifest(models_dir), SessionCache(threads), size=size, models_dir=models_dir
+        )  # scan's defaults
         views, _ = plan_views(sfm, cameras, 0, seed, size)
         out.mkdir(parents=True, exist_ok=True)
         rows, written = [], set()

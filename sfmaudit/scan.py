@@ -36,6 +36,7 @@ LEAK_HIGH = {"ssim": True, "psnr": True, "mae": False}
 # on average; 0.5 rather than 0.45 leaves a margin for flat, textureless photos, which even a grey
 # guess matches moderately well. Any single view above 0.7 is close to a photograph of that place.
 DEFAULT_FAIL_ON = ("ssim>0.5", "worst_ssim>0.7")
+VISIB_THRESHOLD = 0.5  # VisibNet probability below which a point is dropped (scan's default)
 VISIBILITY_MODES = ("net", "sparse", "none")
 DEFAULT_VIRTUAL = 8
 THUMB = 192
@@ -413,7 +414,7 @@ class Attack:
 
     attrs: tuple[str, ...]
     visibility: str  # net | sparse | none
-    threshold: float = 0.5
+    threshold: float = VISIB_THRESHOLD
     cascade: Cascade | None = None
     fallback: str | None = None  # why the interpolation attack is used
 
@@ -487,16 +488,17 @@ def make_attack(
     manifest: Manifest | None,
     cache: SessionCache,
     *,
-    attrs: tuple[str, ...] | None,
-    visibility: str | None,
-    threshold: float,
-    refine: bool,
     size: int,
     models_dir: Path,
+    attrs: tuple[str, ...] | None = None,
+    visibility: str | None = None,
+    threshold: float = VISIB_THRESHOLD,
+    refine: bool = True,
 ) -> Attack:
     """The cascade for the map's attributes (or `attrs`), else the interpolation fallback.
 
-    `visibility=None` means VisibNet when installed, else VisibSparse.
+    `visibility=None` means VisibNet when installed, else VisibSparse. The defaults are
+    `sfmaudit scan`'s.
     """
     attrs = sfm.attributes if attrs is None else attrs
     key = variant_key(attrs)

@@ -41,6 +41,7 @@ from .report import (
 from .scan import (
     DEFAULT_FAIL_ON,
     DEFAULT_VIRTUAL,
+    VISIB_THRESHOLD,
     VISIBILITY_MODES,
     CameraResult,
     Threshold,
@@ -135,7 +136,7 @@ def _options(*, attrs: bool) -> Callable:
             click.option(
                 "--visib-threshold",
                 type=click.FloatRange(0, 1),
-                default=0.5,
+                default=VISIB_THRESHOLD,
                 show_default=True,
                 help="VisibNet probability below which a point is dropped as occluded.",
             ),
