@@ -25,7 +25,7 @@ from .samples import (
     VALIDATION,
     Sample,
     SampleSpec,
-    draw_batch,
+    draw_sample,
     make_sample,
     sample_rng,
 )
@@ -238,14 +238,16 @@ class Trainer:
         return self.optimise(*self.tensors(self.draw(step), flags))
 
     def draw(self, step: int) -> list[Sample]:
-        """Batch `step`: SfM samples, each replaced by a single-photo one at `single_fraction`."""
+        """Batch `step`: SfM samples, each a single-photo one instead at `single_fraction`."""
         cfg = self.cfg
-        samples = draw_batch(self.train_scenes, cfg.spec, cfg.seed, step, cfg.batch)
-        for b in range(cfg.batch if self.singles else 0):
+        samples = []
+        for b in range(cfg.batch):
             rng = sample_rng(cfg.seed, step, b, SINGLE)
-            if rng.random() < cfg.single_fraction:
+            if self.singles and rng.random() < cfg.single_fraction:
                 k = int(rng.integers(len(self.singles)))
-                samples[b] = single_sample(self.singles[k], k, cfg.spec, rng)
+                samples.append(single_sample(self.singles[k], k, cfg.spec, rng))
+            else:
+                samples.append(draw_sample(self.train_scenes, cfg.spec, cfg.seed, step, b))
         return samples
 
     def optimise(self, x, coarse, target, labels, present) -> dict[str, float]:

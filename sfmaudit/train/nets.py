@@ -82,12 +82,11 @@ def pull_push(values: torch.Tensor, weight: torch.Tensor, levels: int) -> torch.
     return fill
 
 
-def dense_inputs(x: torch.Tensor) -> torch.Tensor:
-    """(B, 4, H, W) pull-push fills of `x` = normalised depth + colour in [-1, 1] (0 if absent)."""
-    valid = (x[:, :1] > 0).to(x.dtype)
-    colour = (x[:, -3:] + 1) / 2 * valid  # [0, 1] at points; absent colour (shared: 0) stays 0
-    depth = pull_push(x[:, :1], valid, FILL_LEVELS)
-    return torch.cat([depth, pull_push(colour, valid, FILL_LEVELS) * 2 - 1], 1)
+def dense_inputs(depth: torch.Tensor, colour: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(B, 4, H, W) pull-push fills of normalised depth and colour in [-1, 1] (0 if absent)."""
+    colour = (colour + 1) / 2 * valid  # [0, 1] at points; absent colour (0) fills to grey
+    filled = pull_push(torch.cat([depth, colour], 1), valid, FILL_LEVELS)
+    return torch.cat([filled[:, :1], filled[:, 1:] * 2 - 1], 1)
 
 
 class UNet(nn.Module):
@@ -189,19 +188,19 @@ class InversionNet(nn.Module):
                 colour = x[:, 129:132] if self.shared else x[:, -3:]
             else:
                 colour = torch.zeros_like(x[:, :1]).expand(-1, 3, -1, -1)
-            dense = dense_inputs(torch.cat([x[:, :1], colour], 1))
-            x = torch.cat([x, dense], 1)
+            valid = (x[:, :1] > 0).to(x.dtype)
+            dense = dense_inputs(x[:, :1], colour, valid)
             if self.embed is not None:
-                valid = (x[:, :1] > 0).to(x.dtype)
                 if self.shared:
                     valid = valid * flags[:, :1]  # no descriptors: no code
                 code = self.embed(x[:, 1:129]) * valid
-                x = torch.cat([x, pull_push(code, valid, FILL_LEVELS)], 1)
+                dense = torch.cat([dense, pull_push(code, valid, FILL_LEVELS)], 1)
+            x = torch.cat([x, dense], 1)
         if self.net == "refine":
             x = torch.cat([x, coarse], 1)
         y = self.unet(x)
         if self.residual:  # start from the colour fill (grey without colour) or coarse image
-            base = (coarse if self.net == "refine" else dense[:, 1:]).clamp(-0.99, 0.99)
+            base = (coarse if self.net == "refine" else dense[:, 1:4]).clamp(-0.99, 0.99)
             return torch.tanh(y + 0.5 * torch.log((1 + base) / (1 - base)))  # ONNX 17: no atanh
         return y
 

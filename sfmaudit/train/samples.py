@@ -165,13 +165,17 @@ def draw_batch(
     scenes: list[TrainScene], spec: SampleSpec, seed: int, step: int, batch: int
 ) -> list[Sample]:
     """`batch` samples, each of a uniformly random registered image of the training scenes."""
+    return [draw_sample(scenes, spec, seed, step, b) for b in range(batch)]
+
+
+def draw_sample(
+    scenes: list[TrainScene], spec: SampleSpec, seed: int, step: int, index: int
+) -> Sample:
+    """Sample `index` of batch `step`: a uniformly random registered image of the scenes."""
     pool = [(s, i) for s in scenes for i in s.photo_ids]
-    out = []
-    for b in range(batch):
-        rng = sample_rng(seed, step, b)
-        scene, image_id = pool[rng.integers(len(pool))]
-        out.append(make_sample(scene, image_id, spec, rng))
-    return out
+    rng = sample_rng(seed, step, index)
+    scene, image_id = pool[rng.integers(len(pool))]
+    return make_sample(scene, image_id, spec, rng)
 
 
 @dataclass(frozen=True)
