@@ -41,14 +41,21 @@ def score(pred: np.ndarray, target: np.ndarray) -> Scores:
     return Scores(mae=mae, ssim=ssim, psnr=psnr)
 
 
-def load_photo(path: Path, crop: Crop) -> np.ndarray:
-    """The photo at `path`, scaled and cropped like the points, RGB float32 in [0, 1]."""
+def read_bgr(path: Path) -> np.ndarray:
+    """The photo at `path` as COLMAP sees it: BGR uint8, EXIF orientation ignored."""
     # COLMAP reads raw pixels, ignoring EXIF orientation; so must we, or poses will not match.
+    # np.fromfile + imdecode, not cv2.imread, which fails on non-ASCII paths on Windows.
     flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
     data = np.fromfile(path, np.uint8) if Path(path).is_file() else None
     image = None if data is None or data.size == 0 else cv2.imdecode(data, flags)
     if image is None:
         raise InputError(path, "not a readable image")
+    return image
+
+
+def load_photo(path: Path, crop: Crop) -> np.ndarray:
+    """The photo at `path`, scaled and cropped like the points, RGB float32 in [0, 1]."""
+    image = read_bgr(path)
     h, w = image.shape[:2]
     if abs(w / h - crop.width / crop.height) > _ASPECT_TOL * crop.width / crop.height:
         raise InputError(path, f"photo is {w}x{h}, its camera is {crop.width}x{crop.height}")

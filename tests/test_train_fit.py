@@ -332,6 +332,22 @@ def test_fit_refuses_to_overwrite_a_run_and_a_bad_variant(cache, tmp_path):
     assert result.exit_code == 2 and "use z plus" in result.output
 
 
+def test_resume_keeps_the_runs_rate_unless_a_new_one_is_given(cache, tmp_path):
+    args = ["train", "fit", str(cache), str(tmp_path), "--size", "64", "--width", "0.0625"]
+    args += ["--val-images", "1", "--train-scenes", "room", "--val-scenes", "room", "--quiet"]
+    rates = []
+    for extra in (
+        ["--steps", "1", "--lr", "3e-4"],
+        ["--steps", "2", "--resume"],
+        ["--steps", "3", "--resume", "--lr", "5e-5"],
+    ):
+        result = CliRunner().invoke(main, [*args, *extra])
+        assert result.exit_code == 0, result.output
+        ckpt = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)
+        rates.append((ckpt["state"]["step"], ckpt["config"]["lr"]))
+    assert rates == [(1, 3e-4), (2, 3e-4), (3, 5e-5)]
+
+
 def test_a_compact_checkpoint_resumes_training_where_it_stopped(cache, tmp_path):
     """fp16 weights without Adam state: same step, nearly the same weights, training goes on."""
     from sfmaudit.train.fit import compact_checkpoint

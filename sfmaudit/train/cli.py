@@ -167,7 +167,7 @@ def labels(cache_dir, scenes, size, seed, as_json):
 @click.option("--batch", default=4, show_default=True)
 @click.option("--size", default=128, show_default=True, help="Crop (multiple of 64; paper 256).")
 @click.option("--width", default=0.25, show_default=True, help="Channel multiplier (paper 1).")
-@click.option("--lr", default=1e-4, show_default=True)
+@click.option("--lr", default=1e-4, show_default=True, help="Base rate (given with --resume: new).")
 @click.option("--val-every", default=200, show_default=True)
 @click.option("--val-images", default=6, show_default=True, help="Per validation scene.")
 @click.option("--ckpt-every", default=200, show_default=True)
@@ -228,6 +228,8 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
         cfg = dataclasses.replace(cfg, steps=o["steps"])
         if o["decay_start"] is not None:
             cfg = dataclasses.replace(cfg, decay_start=o["decay_start"])
+        if click.get_current_context().get_parameter_source("lr").name == "COMMANDLINE":
+            cfg = dataclasses.replace(cfg, lr=o["lr"])  # a warm restart at a chosen rate
     else:
         if last.exists():
             raise click.UsageError(f"{last} exists: pass --resume or another RUN_DIR")

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..render import FeatureMap, zbuffer
-from ..scores import load_photo
+from ..scores import load_photo, read_bgr
 from .samples import UNDECIDED, VISIBLE, Sample, SampleSpec, random_window
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -53,10 +53,7 @@ def _extractor(max_features: int):
 
 def extract_photo(path: Path, sift) -> SinglePhoto:
     """Keypoints, descriptors (uint8 as COLMAP stores them) and colours of one photo."""
-    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
-    bgr = cv2.imread(str(path), flags)
-    if bgr is None:
-        raise InputError(path, "not a readable image")
+    bgr = read_bgr(path)
     grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255
     keypoints, descriptors = sift.extract(grey)
     uv = np.asarray(keypoints, np.float32)[:, :2]
