@@ -121,6 +121,22 @@ def test_coarse_net_with_fills_starts_from_the_colour_fill(variant):
         assert out.abs().max() == 0
 
 
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_visib_net_with_fills_starts_as_visib_sparse(cache, variant):
+    from sfmaudit.train.scene import load_scene
+    from sfmaudit.visibility import visib_sparse
+
+    attrs = VARIANTS[variant]
+    model = InversionNet("visib", attrs, width=1 / 16, fill=True, embed=4).eval()
+    samples = draw_batch([load_scene(cache / "room")], FitConfig(size=64).spec, 0, 0, 3)
+    for s in samples:
+        x = torch.from_numpy(s.features.channels(attrs)[None])
+        visible = model(x)[0, 0].detach().numpy() > 0
+        sparse = visib_sparse(s.features)
+        valid = s.features.valid
+        assert (visible[valid] == sparse[valid]).all() and (~sparse[valid]).any()
+
+
 def test_refine_net_with_fills_starts_from_the_coarse_image():
     x = torch.from_numpy(example_input(FULL_ATTRS, 64, 64))
     coarse = torch.tanh(torch.randn(1, 3, 64, 64))

@@ -8,6 +8,8 @@ C128-C64-C32-C3. Every net takes the raw `FeatureMap.channels()` layout and norm
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -18,6 +20,8 @@ HEAD = (128, 64, 32)
 SIZE_MULTIPLE = 2 ** len(ENCODER)
 FILL_LEVELS = len(ENCODER)  # pull-push pyramid depth: 1/64 scale, as coarse as the encoder
 FILL_CHANNELS = 4  # dense depth + dense colour
+VISIB_KERNELS = (3, 7, 15)  # neighbourhoods of VisibNet's nearest-depth cues; 3: VisibSparse's
+VISIB_TOLERANCE = 0.05  # VisibSparse's, where VisibNet's residual starts
 ATTR_CHANNELS = {"z": 1, "D": 128, "C": 3}
 VARIANTS = {"z": ("z",), "zC": ("z", "C"), "zD": ("z", "D"), "zDC": ("z", "D", "C")}
 FULL = ("z", "D", "C")
@@ -89,6 +93,17 @@ def dense_inputs(depth: torch.Tensor, colour: torch.Tensor, valid: torch.Tensor)
     return torch.cat([filled[:, :1], filled[:, 1:] * 2 - 1], 1)
 
 
+def depth_ratios(depth: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(B, len(VISIB_KERNELS), H, W) log(depth / nearest depth in each k×k window); 0 if empty.
+
+    VisibSparse's cue (the kernel-3 ratio against its tolerance), at several scales.
+    """
+    far = torch.where(valid > 0, -depth, torch.full_like(depth, -1e4))  # empty: never nearest
+    near = [-F.max_pool2d(far, k, 1, k // 2) for k in VISIB_KERNELS]
+    safe = torch.where(valid > 0, depth, torch.ones_like(depth))
+    return torch.cat([torch.log(safe / n.clamp_min(1e-6)) for n in near], 1) * valid
+
+
 class UNet(nn.Module):
     """The paper's U-Net at a width multiplier; `out` is "tanh" (images) or "logit"."""
 
@@ -144,14 +159,20 @@ class InversionNet(nn.Module):
         self.fill = fill  # add pull-push fills as input
         cin = in_channels(FULL) + 2 if shared else in_channels(self.attrs)
         cin += (3 if net == "refine" else 0) + (FILL_CHANNELS if fill else 0)
+        if fill and net == "visib":
+            cin += len(VISIB_KERNELS)
+            # VisibSparse as a logit, sharp * (log(1 + tolerance) - kernel-3 ratio), learnable
+            self.sharp = nn.Parameter(torch.tensor(50.0))
+            self.offset = nn.Parameter(torch.tensor(math.log1p(VISIB_TOLERANCE)))
         # A learned per-point code of the descriptor, pull-push filled like the colour, so
         # every pixel sees its neighbours' appearance, not 95 % zeros.
         self.embed = None
         if fill and embed and (shared or "D" in self.attrs):
             self.embed = nn.Sequential(nn.Conv2d(128, embed, 1), nn.ReLU())
             cin += embed
-        # With fills, CoarseNet refines the colour fill and RefineNet the coarse image.
-        self.residual = fill and net in ("coarse", "refine")
+        # With fills, each net refines its baseline: VisibNet VisibSparse, CoarseNet the colour
+        # fill, RefineNet the coarse image.
+        self.residual = fill
         self.unet = UNet(
             cin,
             1 if net == "visib" else 3,
@@ -159,7 +180,7 @@ class InversionNet(nn.Module):
             leaky=net == "refine",
             out="logit" if net == "visib" or self.residual else "tanh",
         )
-        if self.residual:  # zero last conv: training starts exactly at the fill / coarse image
+        if self.residual:  # zero last conv: training starts exactly at the baseline
             nn.init.zeros_(self.unet.head[-1].weight)
             nn.init.zeros_(self.unet.head[-1].bias)
 
@@ -198,6 +219,10 @@ class InversionNet(nn.Module):
             x = torch.cat([x, dense], 1)
         if self.net == "refine":
             x = torch.cat([x, coarse], 1)
+        if self.fill and self.net == "visib":
+            ratios = depth_ratios(x[:, :1], valid)
+            y = self.unet(torch.cat([x, ratios], 1))
+            return y + self.sharp * (self.offset - ratios[:, :1]) * valid
         y = self.unet(x)
         if self.residual:  # start from the colour fill (grey without colour) or coarse image
             base = (coarse if self.net == "refine" else dense[:, 1:4]).clamp(-0.99, 0.99)
