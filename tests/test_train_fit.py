@@ -121,17 +121,21 @@ def test_coarse_net_with_fills_starts_from_the_colour_fill(variant):
         assert out.abs().max() == 0
 
 
+@pytest.mark.parametrize("shared", [False, True])
 @pytest.mark.parametrize("variant", list(VARIANTS))
-def test_visib_net_with_fills_starts_as_visib_sparse(cache, variant):
+def test_visib_net_with_fills_starts_as_visib_sparse(cache, variant, shared):
     from sfmaudit.train.scene import load_scene
     from sfmaudit.visibility import visib_sparse
 
     attrs = VARIANTS[variant]
-    model = InversionNet("visib", attrs, width=1 / 16, fill=True, embed=4).eval()
+    model = InversionNet("visib", attrs, 1 / 16, shared, fill=True, embed=4).eval()
     samples = draw_batch([load_scene(cache / "room")], FitConfig(size=64).spec, 0, 0, 3)
     for s in samples:
         x = torch.from_numpy(s.features.channels(attrs)[None])
-        visible = model(x)[0, 0].detach().numpy() > 0
+        present = None
+        if shared:
+            x, present = expand_variant(x, attrs)
+        visible = model(x, present=present)[0, 0].detach().numpy() > 0
         sparse = visib_sparse(s.features)
         valid = s.features.valid
         assert (visible[valid] == sparse[valid]).all() and (~sparse[valid]).any()

@@ -212,10 +212,9 @@ class InversionNet(nn.Module):
             valid = (x[:, :1] > 0).to(x.dtype)
             dense = dense_inputs(x[:, :1], colour, valid)
             if self.embed is not None:
-                if self.shared:
-                    valid = valid * flags[:, :1]  # no descriptors: no code
-                code = self.embed(x[:, 1:129]) * valid
-                dense = torch.cat([dense, pull_push(code, valid, FILL_LEVELS)], 1)
+                coded = valid * flags[:, :1] if self.shared else valid  # no descriptors: no code
+                code = self.embed(x[:, 1:129]) * coded
+                dense = torch.cat([dense, pull_push(code, coded, FILL_LEVELS)], 1)
             x = torch.cat([x, dense], 1)
         if self.net == "refine":
             x = torch.cat([x, coarse], 1)
