@@ -22,6 +22,7 @@ FILL_LEVELS = len(ENCODER)  # pull-push pyramid depth: 1/64 scale, as coarse as 
 FILL_CHANNELS = 4  # dense depth + dense colour
 VISIB_KERNELS = (3, 7, 15)  # neighbourhoods of VisibNet's nearest-depth cues; 3: VisibSparse's
 VISIB_TOLERANCE = 0.05  # VisibSparse's, where VisibNet's residual starts
+VISIB_SHARPNESS = 10.0  # its logit slope: at 50 the residual never overturned a decision
 ATTR_CHANNELS = {"z": 1, "D": 128, "C": 3}
 VARIANTS = {"z": ("z",), "zC": ("z", "C"), "zD": ("z", "D"), "zDC": ("z", "D", "C")}
 FULL = ("z", "D", "C")
@@ -162,7 +163,7 @@ class InversionNet(nn.Module):
         if fill and net == "visib":
             cin += len(VISIB_KERNELS)
             # VisibSparse as a logit, sharp * (log(1 + tolerance) - kernel-3 ratio), learnable
-            self.sharp = nn.Parameter(torch.tensor(50.0))
+            self.sharp = nn.Parameter(torch.tensor(VISIB_SHARPNESS))
             self.offset = nn.Parameter(torch.tensor(math.log1p(VISIB_TOLERANCE)))
         # A learned per-point code of the descriptor, pull-push filled like the colour, so
         # every pixel sees its neighbours' appearance, not 95 % zeros.
