@@ -119,9 +119,9 @@ def markdown(doc: dict) -> str:
                 "# Visibility step: VisibSparse's neighbourhood",
                 "",
                 f"Scenes {', '.join(s['scenes'])}; {cameras} cameras at {s['size']}²; models "
-                f"`{s['models']}`. Label rates on the SfM-labelled points at 100 % (occluded is the "
-                "positive class); MAE / SSIM of CoarseNet z+D+C after the step, at 60 % and 100 % "
-                "of the points.",
+                f"`{s['models']}`. Label rates on the SfM-labelled points at 100 % (occluded "
+                "is the positive class); MAE / SSIM of CoarseNet z+D+C after the step, at 60 % "
+                "and 100 % of the points.",
                 "",
                 *table(head, body),
             ]

@@ -45,6 +45,7 @@ def _module(path: Path):
 
 quality = _module(REPO / "bench" / "quality.py")
 gallery = _module(REPO / "examples" / "make_gallery.py")
+visibility = _module(REPO / "bench" / "visibility.py")
 
 
 @pytest.fixture(scope="module")
@@ -151,6 +152,25 @@ def test_bench_rows_are_complete_and_deterministic(cache, tiny, tmp_path):
     for heading in ("## Targets", "## Table 4", "## Table 2", "## Table 3", "training steps"):
         assert heading in text
     assert "**Not held out**" in text and "visib → coarse" in text
+
+
+def test_visibility_sweep_drops_more_with_a_wider_window_and_matches_table3(cache, tiny):
+    models, _ = tiny
+    doc = visibility.measure(
+        cache, models, None, size=SIZE, max_images=2, kernels=[3, 7], threads=1
+    )
+    rows = doc["rows"]
+    assert [r["kernel"] for r in rows] == [0, 3, 7]
+    labels = [r["labels"] for r in rows]
+    assert labels[0]["occluded_recall"] == 0 and labels[0]["visible_recall"] == 1
+    recalls = [lab["occluded_recall"] for lab in labels]
+    assert recalls == sorted(recalls) and recalls[-1] > 0  # a wider window only drops more
+    kept = [lab["visible_recall"] for lab in labels]
+    assert kept == sorted(kept, reverse=True)
+    table3 = {r["visibility"]: r for r in _measure(cache, models)["table3"]}
+    for r, vis in zip(rows[:2], ("none", "sparse"), strict=True):
+        assert r["keep_1"]["ssim"] == table3[vis]["ssim"] and r["keep_1"]["cameras"] == 2
+    assert "VisibSparse 7×7" in visibility.markdown(doc)
 
 
 def test_bench_without_models_measures_the_baseline_and_misses_every_target(cache, tmp_path):
