@@ -57,8 +57,8 @@ class KernelAttack(Attack):
     kernel: int = 3
 
     def keep(self, fm: FeatureMap, timings: dict[str, float]) -> np.ndarray:
-        """VisibSparse at `kernel`, or every point."""
-        return visib_sparse(fm, kernel=self.kernel) if self.kernel else fm.valid
+        """VisibSparse at `kernel`, or (0) every point, as `scan --visibility none`."""
+        return visib_sparse(fm, kernel=self.kernel) if self.kernel else super().keep(fm, timings)
 
 
 def measure(cache_dir: Path, models_dir: Path, scenes, *, size, max_images, kernels, threads):
@@ -76,20 +76,21 @@ def measure(cache_dir: Path, models_dir: Path, scenes, *, size, max_images, kern
         for v in c.views
         for fm in [render(c.maps[1.0], v.camera, v.cam_from_world, v.crop(size))]
     ]
+    # One CoarseNet for every row: only the visibility step changes.
+    base, note = build_attack(
+        "coarse", FULL, "sparse", manifest, sessions, size, models_dir, cases[0].maps[1.0]
+    )
+    if base is None:
+        raise InputError(models_dir / "manifest.json", note)
     rows = []
     for k in (0, *kernels):
+        visibility = "sparse" if k else "none"
+        attack = KernelAttack(base.attrs, visibility, cascade=base.cascade, kernel=k)
         counts = np.zeros(len(COUNT_KEYS), np.int64)
         for fm, labels in labelled:
-            counts += label_counts(labels, visib_sparse(fm, kernel=k) if k else fm.valid)
+            counts += label_counts(labels, attack.keep(fm, {}))
         row = {"kernel": k, "labels": visib_rates(counts)}
         for f in FRACTIONS:
-            base, note = build_attack(
-                "coarse", FULL, "sparse", manifest, sessions, size, models_dir, cases[0].maps[f]
-            )
-            if base is None:
-                raise InputError(models_dir / "manifest.json", note)
-            visibility = "sparse" if k else "none"
-            attack = KernelAttack(base.attrs, visibility, cascade=base.cascade, kernel=k)
             res = score_cases(cases, attack, f, size)
             q = quality_row("coarse", FULL, f, attack.visibility, attack, None, res)
             row[f"keep_{f:g}"] = {key: q[key] for key in ("cameras", "mae", "ssim", "psnr")}

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 DIR = click.Path(path_type=Path, file_okay=False)
 ATTRS = ("z", "D", "C")
@@ -228,7 +229,7 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
         cfg = dataclasses.replace(cfg, steps=o["steps"])
         if o["decay_start"] is not None:
             cfg = dataclasses.replace(cfg, decay_start=o["decay_start"])
-        if click.get_current_context().get_parameter_source("lr").name == "COMMANDLINE":
+        if click.get_current_context().get_parameter_source("lr") is ParameterSource.COMMANDLINE:
             cfg = dataclasses.replace(cfg, lr=o["lr"])  # a warm restart at a chosen rate
     else:
         if last.exists():

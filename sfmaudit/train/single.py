@@ -66,7 +66,7 @@ def extract_photo(path: Path, sift) -> SinglePhoto:
 
 
 def load_singles(folder: Path, cache_dir: Path, max_features: int = 2048) -> list[SinglePhoto]:
-    """Every photo under `folder`, its SIFT cached in `cache_dir/_single/<folder name>.npz`."""
+    """Every photo under `folder`, its SIFT cached in `cache_dir/_single/<folder>-<hash>.npz`."""
     photos = sorted(p for p in folder.rglob("*") if p.suffix.lower() in PHOTO_SUFFIXES)
     if not photos:
         raise InputError(folder, "no photos (.jpg/.png) for single-image samples")
