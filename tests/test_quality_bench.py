@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -46,6 +47,7 @@ def _module(path: Path):
 quality = _module(REPO / "bench" / "quality.py")
 gallery = _module(REPO / "examples" / "make_gallery.py")
 visibility = _module(REPO / "bench" / "visibility.py")
+data_scaling = _module(REPO / "bench" / "data_scaling.py")
 
 
 @pytest.fixture(scope="module")
@@ -84,6 +86,33 @@ def tiny(cache, tmp_path_factory) -> tuple[Path, Path]:
     finally:
         torch.set_num_threads(before)
     return root / "models", root / "runs"
+
+
+def _tiny_coarse(cache: Path, out: Path, scenes: tuple[str, ...], steps: int = 2) -> Path:
+    """A tiny shared CoarseNet trained on `scenes`, validated on room, exported to `out`."""
+    torch = pytest.importorskip("torch")
+    from sfmaudit.train.export import export_checkpoint
+    from sfmaudit.train.fit import FitConfig, Trainer
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = FitConfig(
+            net="coarse",
+            size=SIZE,
+            width=1 / 16,
+            batch=2,
+            steps=steps,
+            val_every=steps,
+            val_images=1,
+            train_scenes=scenes,
+            val_scenes=("room",),
+        )
+        Trainer(cfg, cache, out / "run").fit(progress=False)
+        export_checkpoint(out / "run" / "last.pt", out / "models")
+    finally:
+        torch.set_num_threads(before)
+    return out / "models"
 
 
 def _measure(cache: Path, models: Path, **kw) -> dict:
@@ -252,3 +281,48 @@ def _args():
     import argparse
 
     return argparse.Namespace(size=SIZE, seed=0)
+
+
+def test_data_scaling_compares_sets_on_the_same_cameras_and_flags_recipe_changes(
+    cache, tiny, tmp_path
+):
+    # The room copied under other names: training scenes apart from the validation scene.
+    own = tmp_path / "cache"
+    for name in ("room", "room_a", "room_b"):
+        shutil.copytree(cache / "room", own / name)
+    cache = own
+    one = _tiny_coarse(cache, tmp_path / "one", ("room_a",))
+    two = _tiny_coarse(cache, tmp_path / "two", ("room_a", "room_b"))
+    kw = {"size": SIZE, "max_images": 2, "threads": 1}
+    doc = data_scaling.measure(cache, [("two", two), ("one", one)], None, **kw)
+    assert [e["name"] for e in doc["sets"]] == ["one", "two"]  # fewest photos first
+    photos = [e["photos"] for e in doc["sets"]]
+    assert photos[1] == 2 * photos[0] > 0 and doc["recipe_differs"] == []
+    for e in doc["sets"]:
+        assert len(e["rows"]) == 4 * 3
+        assert all(r["cameras"] == 2 for r in e["rows"].values())
+    assert doc["sets"][1]["vs_largest"] == {"mean": 0.0, "se": 0.0, "better": 0, "cameras": 2}
+    # The same cameras as quality.py's CoarseNet-alone rows.
+    row = quality._find(_measure(cache, two)["table4"], "coarse", "zDC", 1.0)
+    assert doc["sets"][1]["rows"]["zDC@1"]["ssim"] == row["ssim"]
+    assert doc["fit"] is not None and "Sets: one: room_a; two: room_a, room_b" in (
+        data_scaling.markdown(doc)
+    )
+
+    longer = _tiny_coarse(cache, tmp_path / "longer", ("room_b",), steps=3)
+    mixed = data_scaling.measure(cache, [("one", one), ("longer", longer)], None, **kw)
+    assert mixed["recipe_differs"] == ["steps"] and mixed["fit"] is None  # same photo count
+    assert "**Recipes differ** in steps" in data_scaling.markdown(mixed)
+    with pytest.raises(InputError, match="also trained on: room"):
+        data_scaling.measure(cache, [("one", one), ("tiny", tiny[0])], None, **kw)
+
+
+def test_data_scaling_fit_extrapolates_the_log_trend_or_declines():
+    fit = data_scaling.log_fit([10, 100, 1000], [0.25, 0.30, 0.35])
+    assert fit["slope_per_decade"] == pytest.approx(0.05)
+    assert fit["log10_photos_for_target"] == pytest.approx(5)  # 0.45 = 0.20 + 0.05 * 5
+    assert data_scaling.log_fit([10, 100], [0.3, 0.3])["log10_photos_for_target"] is None
+    assert data_scaling.log_fit([10, 100], [0.3, 0.29])["log10_photos_for_target"] is None
+    assert data_scaling.log_fit([10, 10], [0.3, 0.4]) is None
+    with pytest.raises(ValueError, match="NAME=DIR"):
+        data_scaling.parse_set("models")
