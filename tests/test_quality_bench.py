@@ -58,60 +58,46 @@ def cache(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
-def tiny(cache, tmp_path_factory) -> tuple[Path, Path]:
-    """A 2-step shared VisibNet and CoarseNet (no RefineNet), exported: (models, runs)."""
+def _train_tiny(
+    cache: Path, runs: Path, models: Path, net: str, scenes: tuple[str, ...], steps: int = 2
+) -> None:
+    """A tiny shared `net` trained on `scenes`, validated on room, exported into `models`."""
     torch = pytest.importorskip("torch")
     from sfmaudit.train.export import export_checkpoint
     from sfmaudit.train.fit import FitConfig, Trainer
 
-    root = tmp_path_factory.mktemp("tiny")
     before = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny nets: threads only add OpenMP waits on a busy CPU
     try:
-        for net in ("visib", "coarse"):
-            cfg = FitConfig(
-                net=net,
-                size=SIZE,
-                width=1 / 16,
-                batch=2,
-                steps=2,
-                val_every=1,
-                val_images=1,
-                train_scenes=("room",),
-                val_scenes=("room",),
-            )
-            Trainer(cfg, cache, root / "runs" / net).fit(progress=False)
-            export_checkpoint(root / "runs" / net / "last.pt", root / "models")
-    finally:
-        torch.set_num_threads(before)
-    return root / "models", root / "runs"
-
-
-def _tiny_coarse(cache: Path, out: Path, scenes: tuple[str, ...], steps: int = 2) -> Path:
-    """A tiny shared CoarseNet trained on `scenes`, validated on room, exported to `out`."""
-    torch = pytest.importorskip("torch")
-    from sfmaudit.train.export import export_checkpoint
-    from sfmaudit.train.fit import FitConfig, Trainer
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
         cfg = FitConfig(
-            net="coarse",
+            net=net,
             size=SIZE,
             width=1 / 16,
             batch=2,
             steps=steps,
-            val_every=steps,
+            val_every=1,
             val_images=1,
             train_scenes=scenes,
             val_scenes=("room",),
         )
-        Trainer(cfg, cache, out / "run").fit(progress=False)
-        export_checkpoint(out / "run" / "last.pt", out / "models")
+        Trainer(cfg, cache, runs / net).fit(progress=False)
+        export_checkpoint(runs / net / "last.pt", models)
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def tiny(cache, tmp_path_factory) -> tuple[Path, Path]:
+    """A 2-step shared VisibNet and CoarseNet (no RefineNet), exported: (models, runs)."""
+    root = tmp_path_factory.mktemp("tiny")
+    for net in ("visib", "coarse"):
+        _train_tiny(cache, root / "runs", root / "models", net, ("room",))
+    return root / "models", root / "runs"
+
+
+def _tiny_coarse(cache: Path, out: Path, scenes: tuple[str, ...], steps: int = 2) -> Path:
+    """A tiny CoarseNet trained on `scenes` alone, exported: its models folder."""
+    _train_tiny(cache, out / "runs", out / "models", "coarse", scenes, steps)
     return out / "models"
 
 
