@@ -46,13 +46,13 @@ FULL = VARIANTS[-1]
 RECIPE_KEYS = ("size", "steps", "width", "batch", "shared", "fill", "embed", "seed")
 
 
-def coarse_training(models_dir: Path) -> dict:
-    """The z+D+C CoarseNet's training metadata from the manifest."""
+def coarse_meta(models_dir: Path) -> dict:
+    """The z+D+C CoarseNet's manifest metadata (training settings, the trainer's validation)."""
     manifest = load_manifest(models_dir)
     entry = manifest.find("coarse", variant_key(FULL)) if manifest else None
     if entry is None:
         raise InputError(models_dir / "manifest.json", "no CoarseNet for z+D+C")
-    return entry.meta.get("training") or {}
+    return entry.meta
 
 
 def photo_counts(cache_dir: Path, scenes: list[str]) -> dict[str, int]:
@@ -94,7 +94,8 @@ def paired(rows: list[dict], base: list[dict]) -> dict:
 
 def measure(cache_dir: Path, sets: list[tuple[str, Path]], scenes, *, size, max_images, threads):
     """One entry per model set (fewest photos first), plus the fit; JSON-ready."""
-    trainings = [coarse_training(d) for _, d in sets]
+    metas = [coarse_meta(d) for _, d in sets]
+    trainings = [m.get("training") or {} for m in metas]
     chosen = list(scenes or default_scenes(load_manifest(sets[0][1])))
     if not chosen:
         raise InputError(sets[0][1] / "manifest.json", "no validation scenes: give --scenes")
@@ -104,7 +105,7 @@ def measure(cache_dir: Path, sets: list[tuple[str, Path]], scenes, *, size, max_
     cases = [load_case(cache_dir, name, size, max_images, 0) for name in chosen]
     sessions = SessionCache(threads)
     entries = []
-    for (name, models_dir), training in zip(sets, trainings, strict=True):
+    for (name, models_dir), meta, training in zip(sets, metas, trainings, strict=True):
         counts = photo_counts(cache_dir, training.get("scenes") or [])
         bench = Bench(cases, load_manifest(models_dir), sessions, size, models_dir)
         rows = {
@@ -119,6 +120,7 @@ def measure(cache_dir: Path, sets: list[tuple[str, Path]], scenes, *, size, max_
                 "scenes": sorted(counts),
                 "photos": sum(counts.values()),
                 "training": {k: training.get(k) for k in RECIPE_KEYS},
+                "trainer_validation": meta.get("validation"),
                 "rows": {
                     k: {key: r[key] for key in ("cameras", "mae", "ssim", "per_camera")}
                     for k, r in rows.items()
@@ -171,7 +173,7 @@ def markdown(doc: dict) -> str:
     s = doc["settings"]
     cameras = doc["sets"][0]["rows"][f"{variant_key(FULL)}@1"]["cameras"] if doc["sets"] else 0
     head = ["set", "scenes", "photos"] + [f"SSIM {plus(variant_key(a))}" for a in VARIANTS]
-    head += ["MAE z+D+C", "Δ SSIM vs largest (± s.e.)", "cameras better"]
+    head += ["MAE z+D+C", "Δ SSIM vs largest (± s.e.)", "cameras better", "trainer's SSIM"]
     body = []
     for e in doc["sets"]:
         r = e["rows"]
@@ -183,6 +185,7 @@ def markdown(doc: dict) -> str:
                 num(r[f"{variant_key(FULL)}@1"]["mae"]),
                 f"{d['mean']:+.3f} ± {num(d['se'])}",
                 f"{d['better']} of {d['cameras']}",
+                num((e["trainer_validation"] or {}).get("ssim")),
             ]
         )
     dens_head = ["set"] + [f"SSIM z+D+C {f:.0%}" for f in FRACTIONS]
@@ -204,8 +207,9 @@ def markdown(doc: dict) -> str:
         f"CoarseNet alone (no visibility step, as `bench/quality.py`'s Table 4 rows) on "
         f"{', '.join(s['scenes'])}: {cameras} cameras at {s['size']}², the same cameras, seeds "
         "and crops for every set. Scores are means over the cameras at 100 % of the points; "
-        "Δ is the per-camera paired SSIM difference from the largest set. One training seed "
-        "per set: seed-to-seed spread is not measured.",
+        "Δ is the per-camera paired SSIM difference from the largest set. The trainer's SSIM "
+        "is z+D+C on its own validation crops at the exported step (from the manifest). One "
+        "training seed per set: seed-to-seed spread is not measured.",
         "",
         *warn,
         "",
