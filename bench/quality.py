@@ -481,6 +481,12 @@ def targets(rows: list[dict]) -> list[dict]:
     else:
         ok = best["ssim"] >= SSIM_TARGET
         detail = f"cascade z+D+C, 100 %: SSIM {best['ssim']:.3f} (paper {PAPER['zDC'][1]:.3f})"
+        scenes = [r for r in by_scene([best]) if r["keep"] == 1.0]
+        if len(scenes) > 1:
+            detail += "; by scene: " + ", ".join(
+                f"{r['scene']} {r['ssim']:.3f} ({r['points']:,.0f} points per camera)"
+                for r in scenes
+            )
         out.append(_verdict(f"z+D+C reaches SSIM >= {SSIM_TARGET}", ok, detail))
 
     for metric, better in (("ssim", "higher"), ("mae", "lower")):
@@ -499,6 +505,29 @@ def targets(rows: list[dict]) -> list[dict]:
         values = ", ".join(f"{plus(v)} {cells[v][metric]:.3f}" for v in PAPER)
         detail = f"cascade, 100 %: {values}" + ("; broken: " + "; ".join(broken) if broken else "")
         out.append(_verdict(name, not broken, detail))
+    return out
+
+
+def by_scene(rows: list[dict], variant: str = "zDC") -> list[dict]:
+    """Table 4's `variant` rows split by scene: mean points per camera, MAE and SSIM."""
+    out = []
+    for r in rows:
+        if r["variant"] != variant or not r["measured"]:
+            continue
+        scenes: dict[str, list[dict]] = {}
+        for c in r.get("per_camera") or []:
+            scenes.setdefault(c["scene"], []).append(c)
+        for scene, cams in scenes.items():
+            out.append(
+                {
+                    "scene": scene,
+                    "method": r["method"],
+                    "keep": r["keep"],
+                    "cameras": len(cams),
+                    "points": rnd(float(np.mean([c["points"] for c in cams]))),
+                    **{k: rnd(float(np.mean([c[k] for c in cams]))) for k in ("mae", "ssim")},
+                }
+            )
     return out
 
 
@@ -623,6 +652,7 @@ def measure(
         ],
         "skipped": [s for c in cases for s in c.skipped],
         "table4": table4,
+        "by_scene": by_scene(table4),
         "table2": bench.table2(),
         "table3": bench.table3(),
         "reference": {
@@ -705,6 +735,25 @@ def _table4_lines(doc: dict) -> list[str]:
                 + [num(c["ssim"] if c else None) for c in cells]
             )
     return table(head, rows)
+
+
+def _scene_lines(doc: dict) -> list[str]:
+    """z+D+C by scene: points per camera and SSIM at each fraction, for every method."""
+    rows = doc["by_scene"]
+    head = ["scene", "method"] + [f"points {f:.0%}" for f in FRACTIONS]
+    head += [f"SSIM {f:.0%}" for f in FRACTIONS]
+    body = []
+    for scene in doc["settings"]["scenes"]:
+        for method in METHODS:
+            cells = {r["keep"]: r for r in rows if (r["scene"], r["method"]) == (scene, method)}
+            if not cells:
+                continue
+            body.append(
+                [scene, METHOD_LABEL[method]]
+                + [num((cells.get(f) or {}).get("points"), 0) for f in FRACTIONS]
+                + [num((cells.get(f) or {}).get("ssim")) for f in FRACTIONS]
+            )
+    return table(head, body)
 
 
 def _paper_lines(doc: dict) -> list[str]:
@@ -829,6 +878,14 @@ def markdown(doc: dict) -> str:
         *(f"- {METHOD_LABEL[m]}: {_method_text(doc, m)}" for m in METHODS),
         "",
         *_table4_lines(doc),
+        "",
+        "## z+D+C by scene and point density",
+        "",
+        "Table 4's z+D+C rows split by scene. Points: the mean number of points projected "
+        "into a camera's window (before the visibility step) at each fraction. The scenes "
+        "differ mostly in how dense their maps are, and SSIM follows the density.",
+        "",
+        *_scene_lines(doc),
         "",
         "## Beside the paper (100 % of the points)",
         "",

@@ -117,6 +117,7 @@ def test_bench_rows_are_complete_and_deterministic(cache, tiny, tmp_path):
         "cameras",
         "skipped",
         "table4",
+        "by_scene",
         "table2",
         "table3",
         "reference",
@@ -145,6 +146,14 @@ def test_bench_rows_are_complete_and_deterministic(cache, tiny, tmp_path):
     fifth = quality._find(rows, "cascade", "zDC", 0.2)["per_camera"]
     assert all(a["points"] < b["points"] for a, b in zip(fifth, full, strict=True))
 
+    # The by-scene split is Table 4's z+D+C rows regrouped: one scene here, so the same means.
+    assert len(doc["by_scene"]) == 3 * 3
+    for r in doc["by_scene"]:
+        row = quality._find(rows, r["method"], "zDC", r["keep"])
+        assert (r["scene"], r["cameras"]) == ("room", 2)
+        assert r["ssim"] == pytest.approx(row["ssim"], abs=1e-5)  # means of rounded cameras
+        assert r["points"] == pytest.approx(sum(c["points"] for c in row["per_camera"]) / 2)
+
     assert [(r["method"], r["variant"]) for r in doc["table2"]] == [
         ("VisibSparse", None),
         *(("VisibNet", v) for v in ("z", "zC", "zD", "zDC")),
@@ -164,7 +173,8 @@ def test_bench_rows_are_complete_and_deterministic(cache, tiny, tmp_path):
     md, js = quality.write_results(doc, tmp_path)
     assert json.loads(js.read_text()) == doc
     text = md.read_text()
-    for heading in ("## Targets", "## Table 4", "## Table 2", "## Table 3", "training steps"):
+    headings = ("## Targets", "## Table 4", "by scene and point density", "## Table 2")
+    for heading in (*headings, "## Table 3", "training steps"):
         assert heading in text
     assert "**Not held out**" in text and "visib → coarse" in text
 
