@@ -881,9 +881,11 @@ def markdown(doc: dict) -> str:
         "",
         "## z+D+C by scene and point density",
         "",
-        "Table 4's z+D+C rows split by scene. Points: the mean number of points projected "
-        "into a camera's window (before the visibility step) at each fraction. The scenes "
-        "differ mostly in how dense their maps are, and SSIM follows the density.",
+        "Table 4's z+D+C rows split by scene. Points: the mean number of pixels holding a "
+        "point in a camera's window, before the visibility step, at the feature-map size "
+        "each attack renders (the nets render at their training scale, so a few points "
+        "share a pixel). The scenes differ in how dense their maps are and in what they "
+        "show; SSIM differs far more between scenes than between the inputs.",
         "",
         *_scene_lines(doc),
         "",
