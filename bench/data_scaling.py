@@ -99,7 +99,7 @@ def measure(cache_dir: Path, sets: list[tuple[str, Path]], scenes, *, size, max_
     chosen = list(scenes or default_scenes(load_manifest(sets[0][1])))
     if not chosen:
         raise InputError(sets[0][1] / "manifest.json", "no validation scenes: give --scenes")
-    overlap = {s for t in trainings for s in t.get("scenes") or []} & set(chosen)
+    overlap = sorted({s for t in trainings for s in t.get("scenes") or []} & set(chosen))
     if overlap:
         raise InputError(sets[0][1], f"validation scenes also trained on: {', '.join(overlap)}")
     cases = [load_case(cache_dir, name, size, max_images, 0) for name in chosen]
