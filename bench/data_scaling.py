@@ -17,7 +17,6 @@ import argparse
 import json
 import math
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +33,8 @@ from quality import (  # noqa: E402  (also puts the repo on sys.path)
     load_case,
     num,
     plus,
+    run_bench,
+    split_scenes,
     table,
 )
 
@@ -243,29 +244,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     a = p.parse_args(argv)
-    start = time.perf_counter()
-    try:
+
+    def compare() -> dict:
         sets = [parse_set(t) for t in a.models]
         if len(sets) < 2:
             raise ValueError("give at least two --models NAME=DIR sets")
-        doc = measure(
+        return measure(
             a.cache,
             sets,
-            [s for s in (a.scenes or "").split(",") if s] or None,
+            split_scenes(a.scenes),
             size=a.size,
             max_images=a.max_images,
             threads=a.threads,
         )
-    except (InputError, ValueError) as e:
-        print(f"data_scaling.py: error: {e}", file=sys.stderr)
-        return 2
-    doc["wall_s"] = round(time.perf_counter() - start, 1)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "data_scaling.md").write_text(markdown(doc), encoding="utf-8")
-    (a.out / "data_scaling.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    print(markdown(doc))
-    print(f"wrote {a.out / 'data_scaling.md'}; wall time {doc['wall_s']:.1f} s")
-    return 0
+
+    return run_bench("data_scaling", compare, a.out, markdown)
 
 
 if __name__ == "__main__":

@@ -926,13 +926,42 @@ def markdown(doc: dict) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
-def write_results(doc: dict, out_dir: Path) -> tuple[Path, Path]:
-    """quality.md and quality.json in `out_dir`."""
+def write_bench(
+    doc: dict, out_dir: Path, name: str, to_markdown: Callable[[dict], str]
+) -> tuple[Path, Path]:
+    """OUT/name.md (`to_markdown(doc)`) and OUT/name.json."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    md, js = out_dir / "quality.md", out_dir / "quality.json"
-    md.write_text(markdown(doc), encoding="utf-8")
+    md, js = out_dir / f"{name}.md", out_dir / f"{name}.json"
+    md.write_text(to_markdown(doc), encoding="utf-8")
     js.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return md, js
+
+
+def write_results(doc: dict, out_dir: Path) -> tuple[Path, Path]:
+    """quality.md and quality.json in `out_dir`."""
+    return write_bench(doc, out_dir, "quality", markdown)
+
+
+def split_scenes(text: str | None) -> list[str] | None:
+    """--scenes a,b as a list (None: the default scenes)."""
+    return [s for s in (text or "").split(",") if s] or None
+
+
+def run_bench(
+    name: str, measure_doc: Callable[[], dict], out_dir: Path, to_markdown: Callable[[dict], str]
+) -> int:
+    """A bench script's main: measure (timed), write OUT/name.{md,json}, print; 2 on bad input."""
+    start = time.perf_counter()
+    try:
+        doc = measure_doc()
+    except (InputError, ValueError) as e:
+        print(f"{name}.py: error: {e}", file=sys.stderr)
+        return 2
+    doc["wall_s"] = round(time.perf_counter() - start, 1)
+    md, js = write_bench(doc, out_dir, name, to_markdown)
+    print(to_markdown(doc))
+    print(f"wrote {md} and {js}; wall time {doc['wall_s']:.1f} s")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -956,28 +985,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     a = p.parse_args(argv)
-    start = time.perf_counter()
-    scenes = [s for s in (a.scenes or "").split(",") if s] or None
-    try:
-        doc = measure(
+    return run_bench(
+        "quality",
+        lambda: measure(
             a.cache,
             a.models or default_models_dir(),
-            scenes,
+            split_scenes(a.scenes),
             size=a.size,
             max_images=a.max_images,
             seed=a.seed,
             threads=a.threads,
             runs_dir=a.runs,
             coarse_visibility=a.coarse_visibility,
-        )
-    except (InputError, ValueError) as e:
-        print(f"quality.py: error: {e}", file=sys.stderr)
-        return 2
-    doc["wall_s"] = round(time.perf_counter() - start, 1)
-    md, js = write_results(doc, a.out)
-    print(markdown(doc))
-    print(f"wrote {md} and {js}; wall time {doc['wall_s']:.1f} s")
-    return 0
+        ),
+        a.out,
+        markdown,
+    )
 
 
 if __name__ == "__main__":

@@ -12,9 +12,7 @@ points (Table 3's row, plus the subsample). Writes OUT/visibility.md and OUT/vis
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,7 +33,9 @@ from quality import (  # noqa: E402  (also puts the repo on sys.path)
     num,
     quality_row,
     render,
+    run_bench,
     score_cases,
+    split_scenes,
     table,
     visib_rates,
 )
@@ -143,30 +143,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     a = p.parse_args(argv)
-    start = time.perf_counter()
-    try:
+
+    def sweep() -> dict:
         kernels = [int(k) for k in a.kernels.split(",")]
         if any(k < 1 or k % 2 == 0 for k in kernels):
             raise ValueError(f"--kernels {a.kernels}: odd sizes ≥ 1")
-        doc = measure(
+        return measure(
             a.cache,
             a.models or default_models_dir(),
-            [s for s in (a.scenes or "").split(",") if s] or None,
+            split_scenes(a.scenes),
             size=a.size,
             max_images=a.max_images,
             kernels=kernels,
             threads=a.threads,
         )
-    except (InputError, ValueError) as e:
-        print(f"visibility.py: error: {e}", file=sys.stderr)
-        return 2
-    doc["wall_s"] = round(time.perf_counter() - start, 1)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "visibility.md").write_text(markdown(doc), encoding="utf-8")
-    (a.out / "visibility.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    print(markdown(doc))
-    print(f"wrote {a.out / 'visibility.md'}; wall time {doc['wall_s']:.1f} s")
-    return 0
+
+    return run_bench("visibility", sweep, a.out, markdown)
 
 
 if __name__ == "__main__":
