@@ -38,7 +38,7 @@ from quality import (  # noqa: E402  (also puts the repo on sys.path)
     table,
 )
 
-from sfmaudit.cascade import SessionCache, load_manifest, variant_key  # noqa: E402
+from sfmaudit.cascade import Manifest, SessionCache, load_manifest, variant_key  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.train.scene import load_scene  # noqa: E402
 
@@ -47,9 +47,8 @@ FULL = VARIANTS[-1]
 RECIPE_KEYS = ("size", "steps", "width", "batch", "shared", "fill", "embed", "seed")
 
 
-def coarse_meta(models_dir: Path) -> dict:
+def coarse_meta(manifest: Manifest | None, models_dir: Path) -> dict:
     """The z+D+C CoarseNet's manifest metadata (training settings, the trainer's validation)."""
-    manifest = load_manifest(models_dir)
     entry = manifest.find("coarse", variant_key(FULL)) if manifest else None
     if entry is None:
         raise InputError(models_dir / "manifest.json", "no CoarseNet for z+D+C")
@@ -95,9 +94,10 @@ def paired(rows: list[dict], base: list[dict]) -> dict:
 
 def measure(cache_dir: Path, sets: list[tuple[str, Path]], scenes, *, size, max_images, threads):
     """One entry per model set (fewest photos first), plus the fit; JSON-ready."""
-    metas = [coarse_meta(d) for _, d in sets]
+    manifests = [load_manifest(d) for _, d in sets]
+    metas = [coarse_meta(m, d) for m, (_, d) in zip(manifests, sets, strict=True)]
     trainings = [m.get("training") or {} for m in metas]
-    chosen = list(scenes or default_scenes(load_manifest(sets[0][1])))
+    chosen = list(scenes or default_scenes(manifests[0]))
     if not chosen:
         raise InputError(sets[0][1] / "manifest.json", "no validation scenes: give --scenes")
     overlap = sorted({s for t in trainings for s in t.get("scenes") or []} & set(chosen))
@@ -106,9 +106,11 @@ def measure(cache_dir: Path, sets: list[tuple[str, Path]], scenes, *, size, max_
     cases = [load_case(cache_dir, name, size, max_images, 0) for name in chosen]
     sessions = SessionCache(threads)
     entries = []
-    for (name, models_dir), meta, training in zip(sets, metas, trainings, strict=True):
+    for (name, models_dir), manifest, meta, training in zip(
+        sets, manifests, metas, trainings, strict=True
+    ):
         counts = photo_counts(cache_dir, training.get("scenes") or [])
-        bench = Bench(cases, load_manifest(models_dir), sessions, size, models_dir)
+        bench = Bench(cases, manifest, sessions, size, models_dir)
         rows = {
             f"{variant_key(a)}@{f:g}": bench.row("coarse", a, f)
             for a in VARIANTS
