@@ -2,7 +2,7 @@
 
 On up to --max-images registered images of each validation scene (spread over the scene as
 `scan --max-cameras` spreads them), the attack runs exactly as `sfmaudit scan` runs it
-(`scan.make_attack`, `scan.scan_view`: same rendering, centre crop, visibility step, cascade and
+(`attack.make_attack`, `scan.scan_view`: same rendering, centre crop, visibility step, cascade and
 scores), with the same cameras, seeds and crops in every row:
 
 * Table 4: MAE / SSIM for inputs z, z+C, z+D, z+D+C at 20, 60 and 100 % of the points (strip's
@@ -40,6 +40,7 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sfmaudit.attack import VISIB_THRESHOLD, Attack, make_attack  # noqa: E402
 from sfmaudit.cascade import (  # noqa: E402
     Manifest,
     SessionCache,
@@ -48,23 +49,14 @@ from sfmaudit.cascade import (  # noqa: E402
     variant_key,
 )
 from sfmaudit.errors import InputError  # noqa: E402
+from sfmaudit.gate import aggregate, finite  # noqa: E402
 from sfmaudit.render import render  # noqa: E402
-from sfmaudit.scan import (  # noqa: E402
-    VISIB_THRESHOLD,
-    Attack,
-    CameraResult,
-    View,
-    aggregate,
-    finite,
-    load_view_photo,
-    make_attack,
-    plan_views,
-    scan_view,
-)
+from sfmaudit.scan import CameraResult, load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import SfmMap, choose_track_elements  # noqa: E402
 from sfmaudit.strip import StripSpec, strip  # noqa: E402
 from sfmaudit.train.samples import OCCLUDED, VISIBLE, SampleSpec, visibility_labels  # noqa: E402
 from sfmaudit.train.scene import TrainScene, load_scene  # noqa: E402
+from sfmaudit.viewpoints import View, plan_views  # noqa: E402
 
 FORMAT = 1
 FRACTIONS = (0.2, 0.6, 1.0)
@@ -239,7 +231,7 @@ def quality_row(
     results: list[tuple[str, CameraResult]],
 ) -> dict:
     """One row of Table 3 or 4: mean scores over the cameras, and each camera's."""
-    agg = aggregate([r for _, r in results]) if results else None
+    agg = aggregate([(r.view.name, r.scores) for _, r in results]) if results else None
     mean = agg.values.get("mean", {}) if agg else {}
     return {
         "method": method,

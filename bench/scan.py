@@ -31,10 +31,12 @@ import pycolmap  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sfmaudit.attack import Attack, make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
-from sfmaudit.scan import Attack, load_view_photo, make_attack, plan_views, scan_view  # noqa: E402
+from sfmaudit.scan import load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import MapImage, SfmMap, load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
+from sfmaudit.viewpoints import plan_views  # noqa: E402
 
 STAGES = ("render_s", "visib_s", "coarse_s", "refine_s", "score_s")
 EXAMPLE = REPO / "examples" / "room"
@@ -75,7 +77,7 @@ def synthetic_map(num_points: int = 1_000_000, num_cameras: int = 200, seed: int
     camera = pycolmap.Camera.create_from_model_id(
         1, pycolmap.CameraModelId.PINHOLE, 700.0, 1024, 768
     )
-    from sfmaudit.scan import look_at
+    from sfmaudit.viewpoints import look_at
 
     images = {}
     for i in range(1, num_cameras + 1):

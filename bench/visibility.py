@@ -40,9 +40,9 @@ from quality import (  # noqa: E402  (also puts the repo on sys.path)
     visib_rates,
 )
 
+from sfmaudit.attack import Attack  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.render import FeatureMap  # noqa: E402
-from sfmaudit.scan import Attack  # noqa: E402
 from sfmaudit.train.samples import SampleSpec, visibility_labels  # noqa: E402
 from sfmaudit.visibility import visib_sparse  # noqa: E402
 

@@ -31,11 +31,13 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sfmaudit.attack import Attack, make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
-from sfmaudit.scan import Attack, load_view_photo, make_attack, plan_views, scan_view  # noqa: E402
+from sfmaudit.scan import load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
+from sfmaudit.viewpoints import plan_views  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "room"
 GALLERY = REPO / "docs" / "gallery"

@@ -23,16 +23,11 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
 from . import __version__, data_dir
 from .errors import InputError
-from .scan import (
-    METRICS,
-    CameraResult,
-    Threshold,
-    Variant,
-    View,
-    aggregate,
-    finite,
-    judge,
-)
+from .gate import METRICS, Threshold, aggregate, finite, judge
+from .plan import ScanPlan, Variant
+from .scan import CameraResult
+from .sfmmap import map_facts
+from .viewpoints import View
 
 SCHEMA_SCAN = "sfmaudit.scan/1"
 SCHEMA_COMPARE = "sfmaudit.compare/1"
@@ -159,11 +154,6 @@ def header(command: str, size: int, seed: int, facts: dict, view_notes: list[str
     }
 
 
-def gate_record(thresholds: tuple[Threshold, ...], defaults: bool) -> dict:
-    """The gate as given."""
-    return {"fail_on": [t.text for t in thresholds], "defaults": defaults}
-
-
 def variant_record(
     variant: Variant,
     results: list[CameraResult],
@@ -171,7 +161,7 @@ def variant_record(
     thresholds: tuple[Threshold, ...],
 ) -> dict:
     """Everything about one attacked variant: attack, aggregates, verdict, cameras."""
-    agg = aggregate(results)
+    agg = aggregate([(r.view.name, r.scores) for r in results])
     verdict = judge(agg, thresholds)
     cameras = []
     for result, paths in zip(results, thumbs, strict=True):
@@ -248,6 +238,37 @@ def compare_summary(head: dict, gate: dict, records: list[dict]) -> dict:
         "variants": records,
         "versions": versions(),
     }
+
+
+def summarise(
+    plan: ScanPlan,
+    command: str,
+    results: list[list[CameraResult]],
+    thumbs: list[list[dict[str, str]]],
+    compare: bool,
+) -> dict:
+    """summary.json of a finished plan: `compare`'s when asked, else `scan`'s."""
+    head = header(command, plan.size, plan.seed, map_facts(plan.sfm), list(plan.notes))
+    thresholds = plan.gate.thresholds
+    records = [
+        variant_record(v, r, t, thresholds)
+        for v, r, t in zip(plan.variants, results, thumbs, strict=True)
+    ]
+    if compare:
+        return compare_summary(head, plan.gate.to_dict(), records)
+    return scan_summary(head, plan.gate.to_dict(), records[0])
+
+
+def write_report(folder: ReportFolder, summary: dict, thresholds: tuple[Threshold, ...]) -> None:
+    """summary.json, junit.xml and report.html into the (still temporary) folder."""
+    records = summary.get("variants") or [summary]
+    if "variants" in summary:
+        template, plot = "compare.html.j2", compare_plot(records, thresholds)
+    else:
+        template, plot = "scan.html.j2", scan_plot(summary, thresholds)
+    folder.write("summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    folder.write("junit.xml", junit_xml(records, summary["command"]))
+    folder.write("report.html", render_html(template, summary, plot))
 
 
 # ---------------------------------------------------------------- junit.xml

@@ -24,37 +24,15 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from .cascade import SessionCache, default_models_dir, load_manifest, parse_attrs
-from .report import (
-    ReportFolder,
-    compare_plot,
-    compare_summary,
-    gate_record,
-    header,
-    junit_xml,
-    render_html,
-    scan_plot,
-    scan_summary,
-    variant_record,
-    write_thumbs,
-)
-from .scan import (
-    DEFAULT_FAIL_ON,
-    DEFAULT_VIRTUAL,
-    VISIB_THRESHOLD,
-    VISIBILITY_MODES,
-    CameraResult,
-    Threshold,
-    Variant,
-    View,
-    iter_scan,
-    make_attack,
-    parse_gate,
-    plan_views,
-)
-from .sfmmap import SfmMap, load_map, map_facts
+from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
+from .gate import DEFAULT_FAIL_ON
+from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
+from .report import ReportFolder, summarise, write_report, write_thumbs
+from .scan import CameraResult, iter_scan
+from .sfmmap import SfmMap, load_map
 from .source import MapSource, open_source
-from .strip import StripSpec, strip
+from .strip import StripSpec
+from .viewpoints import DEFAULT_VIRTUAL
 
 EXIT_UNSCORED = 2  # nothing could be measured: the gate cannot pass what it did not see
 
@@ -379,12 +357,29 @@ def _signed(value: float | None) -> str:
 # ---------------------------------------------------------------- shared pipeline
 
 
-def _gate(values: tuple[str, ...]) -> tuple[tuple[Threshold, ...], bool]:
-    """Parsed --fail-on (or the defaults), and whether the defaults are in force."""
+def _gate(values: tuple[str, ...]) -> Gate:
+    """Parsed --fail-on (or the defaults)."""
     try:
-        return parse_gate(values or DEFAULT_FAIL_ON), not values
+        return Gate.parse(values)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="'--fail-on'") from None
+
+
+def _scan_options(opts: dict) -> ScanOptions:
+    """The typed options of scan and compare."""
+    return ScanOptions(
+        size=opts["size"],
+        seed=opts["seed"],
+        max_cameras=opts["max_cameras"],
+        virtual=opts["virtual"],
+        models_dir=opts["models"],
+        visibility=opts["visibility"],
+        visib_threshold=opts["visib_threshold"],
+        refine=not opts["no_refine"],
+        threads=opts["threads"],
+        attrs=opts.get("attrs"),
+        fail_on=tuple(opts["fail_on"]),
+    )
 
 
 def _protected(source: MapSource) -> list[Path]:
@@ -396,69 +391,52 @@ def _protected(source: MapSource) -> list[Path]:
     return paths
 
 
-def _attack(variant_sfm: SfmMap, cache: SessionCache, opts: dict, attrs=None):
-    """The attack for one map variant, from the shared options."""
-    models_dir = opts["models"] or default_models_dir()
-    return make_attack(
-        variant_sfm,
-        load_manifest(models_dir),
-        cache,
-        attrs=attrs,
-        visibility=opts["visibility"],
-        threshold=opts["visib_threshold"],
-        refine=not opts["no_refine"],
-        size=opts["size"],
-        models_dir=models_dir,
-    )
-
-
-@contextmanager
-def _opened(map_spec: str, opts: dict, ui) -> Iterator[tuple[SfmMap, ReportFolder]]:
-    """The loaded map and the report folder being built, both cleaned up on exit."""
-    with (
-        open_source(map_spec, opts["database"], opts["images"], progress=ui.bars) as source,
-        ReportFolder(opts["out"], _protected(source)) as folder,
-    ):
-        with ui.loading("loading map"):
-            sfm = load_map(source, opts["seed"])
-        yield sfm, folder
-
-
-def _attack_views(ctx, ui, folder, sfm: SfmMap, variants: list, opts: dict):
-    """Warn about fallbacks, plan the viewpoints, attack them with every variant.
-
-    Returns the report header and, per variant, the camera results and their thumbnails.
-    """
-    for variant in variants:
-        if variant.attack.fallback:
-            ui.fallback(variant)
-    views, notes = plan_views(sfm, opts["max_cameras"], opts["virtual"], opts["seed"], opts["size"])
-    for text in notes:
-        ui.note(text)
-    results, thumbs = _run(ui, folder, views, variants, opts["size"])
-    head = header(_command_line(ctx), opts["size"], opts["seed"], map_facts(sfm), notes)
-    return head, results, thumbs
+def _plan(sfm: SfmMap, specs: list[StripSpec | None], options: ScanOptions, gate: Gate):
+    """The scan's plan; a bad --attrs is a usage error."""
+    try:
+        return build_plan(sfm, specs, options, gate)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="'--attrs'") from None
 
 
 def _run(
-    ui: Ui, folder: ReportFolder, views: list[View], variants: list[Variant], size: int
+    ui: Ui, folder: ReportFolder, plan: ScanPlan
 ) -> tuple[list[list[CameraResult]], list[list[dict[str, str]]]]:
     """Attack every view of every variant, writing thumbnails as they come."""
-    results: list[list[CameraResult]] = [[] for _ in variants]
-    thumbs: list[list[dict[str, str]]] = [[] for _ in variants]
-    with ui.stages(len(views) * len(variants)) as advance:
-        for i, result in iter_scan(views, variants, size, progress=advance):
+    results: list[list[CameraResult]] = [[] for _ in plan.variants]
+    thumbs: list[list[dict[str, str]]] = [[] for _ in plan.variants]
+    with ui.stages(len(plan.views) * len(plan.variants)) as advance:
+        for i, result in iter_scan(plan, progress=advance):
             thumbs[i].append(write_thumbs(folder, i, result))
             result.thumbs = {}  # on disk now; 200 cameras of arrays need not stay in memory
             results[i].append(result)
     return results, thumbs
 
 
-def _write(folder: ReportFolder, summary: dict, template: str, plot: dict, records: list[dict]):
-    """summary.json, junit.xml and report.html into the (still temporary) folder."""
-    folder.write("summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    folder.write("junit.xml", junit_xml(records, summary["command"]))
-    folder.write("report.html", render_html(template, summary, plot))
+def _execute(
+    ctx: click.Context, map_spec: str, opts: dict, specs: list[StripSpec | None], compare: bool
+) -> tuple[Ui, dict]:
+    """Load, plan, attack, summarise and write the report; returns the summary."""
+    gate = _gate(opts["fail_on"])
+    options = _scan_options(opts)
+    ui = Ui(opts["quiet"], opts["as_json"])
+    with (
+        open_source(map_spec, opts["database"], opts["images"], progress=ui.bars) as source,
+        ReportFolder(opts["out"], _protected(source)) as folder,
+    ):
+        with ui.loading("loading map"):
+            sfm = load_map(source, options.seed)
+        plan = _plan(sfm, specs, options, gate)
+        for v in plan.variants:
+            if v.attack.fallback:
+                ui.fallback(v)
+        for text in plan.notes:
+            ui.note(text)
+        results, thumbs = _run(ui, folder, plan)
+        summary = summarise(plan, _command_line(ctx), results, thumbs, compare=compare)
+        write_report(folder, summary, plan.gate.thresholds)
+        folder.commit()
+    return ui, summary
 
 
 def _finish(
@@ -476,9 +454,14 @@ def _finish(
     if as_json:
         click.echo(json.dumps(summary, indent=2, allow_nan=False))
     if status == "unscored":
+        why = (
+            "no viewpoint had a photo to score against (give --images DIR)"
+            if not summary["map"]["attributes"]["photos"]
+            else "no viewpoint could be scored (each camera's note says why)"
+        )
         click.echo(
-            f"sfmaudit: error: {summary['map']['source']}: no viewpoint had a photo to score "
-            f"against (give --images DIR); the report in {out} shows unscored reconstructions",
+            f"sfmaudit: error: {summary['map']['source']}: {why}; the report in {out} shows "
+            "unscored reconstructions",
             err=True,
         )
     ctx.exit(exit_code)
@@ -488,6 +471,9 @@ def _strip_spec(items: tuple[str, ...], keep: float, seed: int) -> StripSpec | N
     """--strip/--keep of `scan` as one spec, or None when nothing is stripped."""
     if not items and keep == 1.0:
         return None
+    if not 0 < keep <= 1:
+        message = f"keep fraction must be in (0, 1], got {keep:g}"
+        raise click.BadParameter(message, param_hint="'--keep'")
     try:
         return StripSpec.parse(items, keep=keep, seed=seed)
     except ValueError as e:
@@ -527,25 +513,8 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     Exit status: 0 no threshold crossed; 1 leak over a threshold; 2 usage or input error,
     including a map with no photo to score against (the report is still written).
     """
-    thresholds, defaults = _gate(opts["fail_on"])
     spec = _strip_spec(opts["strip_items"], opts["keep"], opts["seed"])
-    ui = Ui(opts["quiet"], opts["as_json"])
-    out = opts["out"]
-    with _opened(map_spec, opts, ui) as (sfm, folder):
-        target = strip(sfm, spec) if spec else sfm
-        attrs = None
-        if opts["attrs"]:
-            try:
-                attrs = parse_attrs(opts["attrs"], target.attributes)
-            except ValueError as e:
-                raise click.BadParameter(str(e), param_hint="'--attrs'") from None
-        attack = _attack(target, SessionCache(opts["threads"]), opts, attrs)
-        variant = Variant(spec.label if spec else "unstripped", spec, target, attack)
-        head, results, thumbs = _attack_views(ctx, ui, folder, sfm, [variant], opts)
-        record = variant_record(variant, results[0], thumbs[0], thresholds)
-        summary = scan_summary(head, gate_record(thresholds, defaults), record)
-        _write(folder, summary, "scan.html.j2", scan_plot(record, thresholds), [record])
-        folder.commit()
+    ui, summary = _execute(ctx, map_spec, opts, [spec], compare=False)
     _print_scan(ui, summary)
     detail = "; ".join(summary["triggered"]) or (
         "no threshold crossed" if summary["verdict"] == "pass" else "nothing measured"
@@ -553,7 +522,14 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     if summary["attack"] == "interpolation":
         detail += " (interpolation attack only)"
     _finish(
-        ctx, ui, summary, opts["as_json"], out, summary["verdict"], detail, summary["exit_code"]
+        ctx,
+        ui,
+        summary,
+        opts["as_json"],
+        opts["out"],
+        summary["verdict"],
+        detail,
+        summary["exit_code"],
     )
 
 
@@ -608,24 +584,9 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
     Exit status: 0 done; 2 usage or input error, including a map with no photo to score
     against (the report is still written).
     """
-    thresholds, defaults = _gate(opts["fail_on"])
     specs = _variant_specs(opts["strip_items"], opts["keeps"], opts["seed"])
-    ui = Ui(opts["quiet"], opts["as_json"])
-    out = opts["out"]
-    with _opened(map_spec, opts, ui) as (sfm, folder):
-        cache = SessionCache(opts["threads"])
-        variants = [Variant("unstripped", None, sfm, _attack(sfm, cache, opts))]
-        for spec in specs:
-            stripped = strip(sfm, spec)
-            variants.append(Variant(spec.label, spec, stripped, _attack(stripped, cache, opts)))
-        head, results, thumbs = _attack_views(ctx, ui, folder, sfm, variants, opts)
-        records = [
-            variant_record(v, r, t, thresholds)
-            for v, r, t in zip(variants, results, thumbs, strict=True)
-        ]
-        summary = compare_summary(head, gate_record(thresholds, defaults), records)
-        _write(folder, summary, "compare.html.j2", compare_plot(records, thresholds), records)
-        folder.commit()
+    ui, summary = _execute(ctx, map_spec, opts, [None, *specs], compare=True)
+    records = summary["variants"]
     _print_compare(ui, summary)
     base = records[0]
     if base["verdict"] == "unscored":
@@ -637,4 +598,4 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
         if best:
             top = next(r for r in records if r["label"] == best)
             detail += f"; most leakage removed by {best} (mean SSIM {top['delta']['ssim']:+.3f})"
-    _finish(ctx, ui, summary, opts["as_json"], out, status, detail, code)
+    _finish(ctx, ui, summary, opts["as_json"], opts["out"], status, detail, code)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from conftest import make_map
 
+from sfmaudit.attack import make_attack
 from sfmaudit.cascade import (
     SessionCache,
     load_cascade,
@@ -29,7 +30,6 @@ from sfmaudit.cascade import (
 )
 from sfmaudit.errors import InputError
 from sfmaudit.render import render_image
-from sfmaudit.scan import make_attack
 from sfmaudit.sfmmap import load_map
 from sfmaudit.strip import StripSpec, strip
 
@@ -401,7 +401,8 @@ def test_scanning_never_imports_torch(tmp_path, models):
 
 
 def test_nets_see_maps_at_their_training_scale_and_scores_use_the_report_size(sfm, models):
-    from sfmaudit.scan import load_view_photo, plan_views, scan_view
+    from sfmaudit.scan import load_view_photo, scan_view
+    from sfmaudit.viewpoints import plan_views
 
     attack = _attack(sfm, models, size=256)
     # Trained on 64² crops of images scaled to ~1.54x that: attacked at 128, not 256.
@@ -428,7 +429,8 @@ def test_nets_see_maps_at_their_training_scale_and_scores_use_the_report_size(sf
 
 def test_a_weaker_cascade_never_lowers_the_reported_leak(sfm, models, monkeypatch):
     from sfmaudit.cascade import Cascade
-    from sfmaudit.scan import load_view_photo, plan_views, scan_view
+    from sfmaudit.scan import load_view_photo, scan_view
+    from sfmaudit.viewpoints import plan_views
 
     attack = _attack(sfm, models, refine=False)
     view = plan_views(sfm, 1, 0, 0, 128)[0][0]

@@ -19,8 +19,8 @@ from conftest import EXAMPLE, make_map, tree_hash
 from sfmaudit import report
 from sfmaudit.cli import main
 from sfmaudit.errors import InputError
+from sfmaudit.gate import parse_gate
 from sfmaudit.report import ReportFolder, check_output, junit_xml, ssim_plot
-from sfmaudit.scan import parse_gate
 
 HOSTILE = 'x"><script>alert(1)</script><img src=q onerror=alert(2)>&amp;\x1b[31m.png'
 VOID = {
@@ -281,7 +281,7 @@ def test_failed_run_leaves_no_report(tmp_path, monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("template exploded")
 
-    monkeypatch.setattr("sfmaudit.scan_cli.render_html", broken)
+    monkeypatch.setattr("sfmaudit.report.render_html", broken)
     with pytest.raises(RuntimeError):
         CliRunner().invoke(
             main,

@@ -17,26 +17,27 @@ from conftest import EXAMPLE, make_map, tree_hash
 from test_cascade import build_models
 
 from sfmaudit.cli import main
-from sfmaudit.render import render
-from sfmaudit.scan import (
+from sfmaudit.gate import (
     DEFAULT_FAIL_ON,
     Aggregate,
-    CameraResult,
     Threshold,
-    View,
     aggregate,
-    camera_centres,
     camera_failures,
+    judge,
+    parse_gate,
+)
+from sfmaudit.render import render
+from sfmaudit.scores import Scores
+from sfmaudit.sfmmap import load_map
+from sfmaudit.viewpoints import (
+    View,
+    camera_centres,
     dense_targets,
     farthest_point_sample,
-    judge,
     look_at,
-    parse_gate,
     plan_views,
     virtual_views,
 )
-from sfmaudit.scores import Scores
-from sfmaudit.sfmmap import load_map
 
 needs_example = pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
 
@@ -257,10 +258,8 @@ def test_gate_splits_commas_and_repeats():
 
 
 def _result(name: str, ssim: float | None, mae: float = 0.2, psnr: float = 15.0):
-    """A CameraResult with given scores (None: unscored)."""
-    view = types.SimpleNamespace(name=name)
-    scores = None if ssim is None else Scores(mae=mae, ssim=ssim, psnr=psnr)
-    return CameraResult(view, 10, 8, scores, None if scores else "no photo", {})
+    """A camera name with given scores (None: unscored), as `aggregate` takes them."""
+    return name, None if ssim is None else Scores(mae=mae, ssim=ssim, psnr=psnr)
 
 
 def test_aggregate_worst_is_the_most_leaking_camera():

@@ -1,0 +1,82 @@
+"""The scan's output does not drift: summaries of the bundled room match the recorded ones.
+
+Recorded with the code before the scan's plan was split out of the CLI; rerun with
+SFMAUDIT_UPDATE_GOLDEN=1 only when a change of the numbers is intended (and say so in the commit).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from conftest import EXAMPLE
+
+from sfmaudit.cli import main
+
+GOLDEN = Path(__file__).parent / "data"
+MODELS = Path(__file__).parents[1] / "models"  # the shipped cascade, not the suite's default
+RUNS = {
+    "scan": ["scan", "--size", "128", "--max-cameras", "4"],
+    "compare": [
+        "compare",
+        "--size",
+        "128",
+        "--max-cameras",
+        "3",
+        "--strip",
+        "color",
+        "--keep",
+        "0.5",
+    ],
+}
+_VOLATILE = {"created_utc", "timing_s", "command", "versions", "source"}
+
+
+def _stable(value):
+    """The summary without what changes from run to run (times, versions, paths)."""
+    if isinstance(value, dict):
+        return {k: _stable(v) for k, v in value.items() if k not in _VOLATILE}
+    if isinstance(value, list):
+        return [_stable(v) for v in value]
+    return value
+
+
+def _close(a, b, path="") -> list[str]:
+    """Where two JSON values differ (floats to 1e-6)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = sorted(set(a) | set(b))
+        return [d for k in keys for d in _close(a.get(k), b.get(k), f"{path}.{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            d
+            for i, (x, y) in enumerate(zip(a, b, strict=True))
+            for d in _close(x, y, f"{path}[{i}]")
+        ]
+    if isinstance(a, float) and isinstance(b, float):
+        return [] if abs(a - b) <= 1e-6 * max(1.0, abs(a)) else [f"{path}: {a} != {b}"]
+    return [] if a == b else [f"{path}: {a!r} != {b!r}"]
+
+
+@pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
+@pytest.mark.parametrize("command", sorted(RUNS))
+def test_room_summary_matches_the_recorded_one(command, tmp_path):
+    args = [
+        RUNS[command][0],
+        str(EXAMPLE),
+        "-o",
+        str(tmp_path / "r"),
+        "-q",
+        "--models",
+        str(MODELS),
+    ]
+    args += RUNS[command][1:]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    summary = _stable(json.loads((tmp_path / "r" / "summary.json").read_text()))
+    golden = GOLDEN / f"golden_{command}_room.json"
+    if os.environ.get("SFMAUDIT_UPDATE_GOLDEN"):
+        golden.write_text(json.dumps(summary, indent=1) + "\n")
+    assert not _close(summary, json.loads(golden.read_text()))[:10]
