@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
@@ -70,7 +71,7 @@ def _yes(flag: bool) -> str:
 def info(map_spec: str, database: Path | None, images: Path | None, seed: int, as_json: bool):
     """Describe MAP: points, images, cameras, attributes present, track lengths."""
     with open_source(map_spec, database, images, progress=not as_json) as source:
-        facts = map_facts(load_map(source, seed))
+        facts = {**map_facts(load_map(source, seed)), "resolved": source.resolved()}
     if as_json:
         click.echo(json.dumps(facts, indent=2))
         return
@@ -89,6 +90,8 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     table.add_row(
         "track length", f"mean {t['mean']:.2f}, median {t['median']:g}, {t['min']}–{t['max']}"
     )
+    for what, path in facts["resolved"].items():
+        table.add_row(f"{what} used", escape(path or "none found"))
     for note in facts["notes"]:
         table.add_row("note", note)
     Console().print(table)
@@ -105,15 +108,20 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     help="color, sift or keep=<fraction>; repeat or comma-separate to compose.",
 )
 @click.option("--keep", type=float, default=1.0, help="Fraction of points to keep (seeded).")
-def strip_cmd(map_spec, out, database, images, seed, items, keep):
+@click.option("--force", is_flag=True, help="Replace OUT if it holds an earlier stripped model.")
+def strip_cmd(map_spec, out, database, images, seed, items, keep, force):
     """Write MAP without the stripped attributes to OUT: the model a release would ship."""
+    if not 0 < keep <= 1:
+        raise click.BadParameter(f"keep fraction must be in (0, 1], got {keep:g}", "--keep")
     try:
         spec = StripSpec.parse(items, keep=keep, seed=seed)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--strip") from None
+    if spec.label == "unstripped":
+        raise click.UsageError("nothing to strip: give --strip color|sift|keep=F or --keep F < 1")
     with open_source(map_spec, database, images) as source:
         sfm = load_map(source, seed)
-        write_stripped(sfm, spec, out)
+        write_stripped(sfm, spec, out, force)
     click.echo(f"wrote {out} ({spec.label})")
 
 

@@ -29,7 +29,8 @@ _OPS: dict[str, Callable[[float, float], bool]] = {
 }
 _EXPR = re.compile(
     r"^\s*(?:(mean|median|worst)_)?(ssim|mae|psnr)\s*(>=|<=|>|<)\s*"
-    r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*$"
+    r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*$",
+    re.IGNORECASE,  # `SSIM>0.5` is how people write it
 )
 
 
@@ -51,10 +52,11 @@ class Threshold:
                 f"bad threshold {text!r}: want e.g. ssim>0.5, median_ssim>0.4, worst_mae<0.1"
             )
         agg, metric, op, value = match.groups()
+        agg, metric = (agg or "mean").lower(), metric.lower()
         number = float(value)
         if not math.isfinite(number):
             raise ValueError(f"bad threshold {text!r}: the value must be finite")
-        return cls(agg or "mean", metric, op, number)
+        return cls(agg, metric, op, number)
 
     @property
     def text(self) -> str:

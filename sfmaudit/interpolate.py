@@ -6,8 +6,6 @@ It is the floor the learned cascade must beat, and what scans fall back to with 
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
-from scipy.spatial import QhullError
 
 from .render import FeatureMap
 
@@ -16,6 +14,10 @@ GRAY = 0.5  # with no colour to spread, the honest guess is mid-grey
 
 def interpolate_colours(fm: FeatureMap, keep: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) float32 image in [0, 1] from the colours at the kept valid pixels."""
+    # Deferred: scipy.interpolate costs half a second at every `sfmaudit` start.
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+    from scipy.spatial import QhullError
+
     h, w = fm.depth.shape
     mask = fm.valid if keep is None else fm.valid & keep
     if fm.rgb is None or not mask.any():

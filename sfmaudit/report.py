@@ -279,13 +279,15 @@ def _xml_text(text: object) -> str:
     return _XML_BAD.sub("\ufffd", str(text))
 
 
-def _suite(parent: ET.Element, name: str, record: dict, classname: str) -> tuple[int, int, int]:
-    """One <testsuite> for a variant; returns (tests, failures, skipped)."""
+def _suite(
+    parent: ET.Element, name: str, record: dict, classname: str
+) -> tuple[int, int, int, int]:
+    """One <testsuite> for a variant; returns (tests, failures, skipped, errors)."""
     suite = ET.SubElement(parent, "testsuite", name=_xml_text(name))
     props = ET.SubElement(suite, "properties")
     for key in ("attack", "variant", "visibility", "verdict"):
         ET.SubElement(props, "property", name=key, value=_xml_text(record[key]))
-    failures = skipped = 0
+    failures = skipped = errors = 0
     total_time = 0.0
     for cam in record["cameras"]:
         seconds = sum(cam["timing_s"].values())
@@ -318,21 +320,22 @@ def _suite(parent: ET.Element, name: str, record: dict, classname: str) -> tuple
             case, "failure", type="leak", message=_xml_text("; ".join(record["triggered"]))
         )
     elif record["verdict"] == "unscored":
-        skipped += 1
-        ET.SubElement(case, "skipped", message="no camera could be scored")
+        # The job exits 2: a skip would show a green dashboard for a map nobody measured.
+        errors += 1
+        ET.SubElement(case, "error", type="unscored", message="no camera could be scored")
     tests = len(record["cameras"]) + 1
     suite.set("tests", str(tests))
     suite.set("failures", str(failures))
-    suite.set("errors", "0")
+    suite.set("errors", str(errors))
     suite.set("skipped", str(skipped))
     suite.set("time", f"{total_time:.3f}")
-    return tests, failures, skipped
+    return tests, failures, skipped, errors
 
 
 def junit_xml(records: list[dict], command: str) -> bytes:
     """JUnit XML: one suite per variant, one test case per camera plus the aggregate gate."""
     root = ET.Element("testsuites", name=_xml_text(f"sfmaudit: {command}"))
-    totals = [0, 0, 0]
+    totals = [0, 0, 0, 0]
     for rec in records:
         label = re.sub(r"[^A-Za-z0-9]+", "_", rec["label"]).strip("_") or "variant"
         counts = _suite(
@@ -342,7 +345,7 @@ def junit_xml(records: list[dict], command: str) -> bytes:
     root.set("tests", str(totals[0]))
     root.set("failures", str(totals[1]))
     root.set("skipped", str(totals[2]))
-    root.set("errors", "0")
+    root.set("errors", str(totals[3]))
     ET.indent(root)
     return ET.tostring(root, encoding="utf-8", xml_declaration=True)
 

@@ -186,12 +186,18 @@ def _safe(text: object) -> str:
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
 
 
+def _width(stderr: bool) -> int | None:
+    """Terminal width; in a CI log (no terminal) wide enough that no table is cut at 80."""
+    probe = Console(stderr=stderr)
+    return None if probe.is_terminal else max(probe.width, 160)
+
+
 class Ui:
     """Terminal output: bars and tables for people, loud warnings always, JSON when asked."""
 
     def __init__(self, quiet: bool, as_json: bool):
-        self.err = Console(stderr=True, highlight=False)
-        self.human = self.err if as_json else Console(highlight=False)
+        self.err = Console(stderr=True, highlight=False, width=_width(True))
+        self.human = self.err if as_json else Console(highlight=False, width=_width(False))
         self.quiet = quiet
         self.tables = not quiet
         self.bars = not quiet and self.err.is_terminal
@@ -248,14 +254,15 @@ class Ui:
             yield lambda stage: bar.advance(tasks[stage])
 
     def verdict(self, status: str, detail: str, out: Path) -> None:
-        """The one line that matters."""
+        """The one line that matters; printed even with -q, so a CI log always says it."""
+        word = {"leak": "LEAK", "pass": "PASS"}.get(status, "NOT SCORED")
         if self.quiet:
+            self.human.print(Text(f"sfmaudit: {word}: {_safe(detail)} ({out / 'report.html'})"))
             return
         style = {"leak": "bold white on red", "pass": "bold white on green"}.get(
             status, "bold black on yellow"
         )
-        word = {"leak": " LEAK ", "pass": " PASS "}.get(status, " NOT SCORED ")
-        self.human.print(Text(word, style=style), Text(" " + _safe(detail)))
+        self.human.print(Text(f" {word} ", style=style), Text(" " + _safe(detail)))
         self.human.print(f"report: {escape(str(out / 'report.html'))}")
 
 
@@ -292,10 +299,11 @@ def _print_scan(ui: Ui, summary: dict) -> None:
         top = Table(title="most leaking cameras")
         for col in ("#", "camera", "SSIM", "MAE", "PSNR", "gate"):
             top.add_column(col, justify="right" if col in ("#", "SSIM", "MAE", "PSNR") else "left")
-        for cam in sorted(scored, key=lambda c: -c["scores"]["ssim"])[:5]:
+        ranked = sorted(scored, key=lambda c: -c["scores"]["ssim"])[:5]
+        for rank, cam in enumerate(ranked, 1):
             s = cam["scores"]
             top.add_row(
-                str(cam["index"]),
+                str(rank),
                 Text(_safe(cam["name"])),
                 _metric(s["ssim"]),
                 _metric(s["mae"]),
@@ -426,6 +434,7 @@ def _execute(
     ):
         with ui.loading("loading map"):
             sfm = load_map(source, options.seed)
+        ui.note("; ".join(f"{k}: {v or 'none found'}" for k, v in source.resolved().items()))
         plan = _plan(sfm, specs, options, gate)
         for v in plan.variants:
             if v.attack.fallback:

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 from .errors import InputError
 from .render import Crop
@@ -31,6 +30,9 @@ class Scores:
 
 def score(pred: np.ndarray, target: np.ndarray) -> Scores:
     """Scores of an (H, W, 3) reconstruction in [0, 1] against the target in [0, 1]."""
+    # Deferred: scikit-image pulls in scipy.stats, a second of `sfmaudit --help`.
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
     if pred.shape != target.shape:
         raise ValueError(f"shape mismatch: {pred.shape} vs {target.shape}")
     pred = np.clip(pred.astype(np.float64), 0, 1)

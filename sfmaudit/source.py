@@ -76,6 +76,14 @@ class MapSource:
     database: Path | None
     images_dir: Path | None
 
+    def resolved(self) -> dict[str, str | None]:
+        """Which model folder, database and photo folder the MAP resolved to, for people."""
+        return {
+            "model": f"{self.model_dir} ({self.model_format})",
+            "database": None if self.database is None else str(self.database),
+            "images": None if self.images_dir is None else str(self.images_dir),
+        }
+
 
 # ---------------------------------------------------------------- model discovery
 
@@ -149,18 +157,45 @@ def _given(path: Path | str | None, want_dir: bool) -> Path | None:
     return path
 
 
+def _discover(model_dir: Path, top: Path, name: str, want_dir: bool) -> Path | None:
+    """`name` beside the model or in a folder above it, up to `top` (a project holds sparse/0)."""
+    folder = model_dir
+    while True:
+        found = folder / name
+        if found.is_dir() if want_dir else found.is_file():
+            return found
+        if folder == top or folder.parent == folder:
+            return None
+        folder = folder.parent
+
+
+def _project_top(root: Path, model_dir: Path) -> Path:
+    """How far up to look for database.db and images/: the project of a `.../sparse/N` model."""
+    top = root
+    # Pointing at sparse/0 or sparse/ is what COLMAP and hloc users do: look up to the project.
+    for _ in range(2):
+        if top.name == "sparse" or top.name.isdigit():
+            top = top.parent
+    return top if top in model_dir.parents or top == model_dir else root
+
+
 def _source_at(
-    origin: str, root: Path, model: tuple[Path, str], database: Path | None, images: Path | None
+    origin: str,
+    root: Path,
+    model: tuple[Path, str],
+    database: Path | None,
+    images: Path | None,
+    top: Path | None = None,
 ) -> MapSource:
-    """MapSource for a model found under root, discovering database.db and images/ beside it."""
-    found_db = root / "database.db"
-    found_images = root / "images"
+    """MapSource for a model found under root, discovering database.db and images/ near it."""
+    top = top or _project_top(root.absolute(), model[0].absolute())
+    model_dir = model[0].absolute()
     return MapSource(
         origin=origin,
         model_dir=model[0],
         model_format=model[1],
-        database=database or (found_db if found_db.is_file() else None),
-        images_dir=images or (found_images if found_images.is_dir() else None),
+        database=database or _discover(model_dir, top, "database.db", want_dir=False),
+        images_dir=images or _discover(model_dir, top, "images", want_dir=True),
     )
 
 
@@ -427,7 +462,8 @@ def _from_archive(
     dest.mkdir()
     (_unpack_zip if kind == "zip" else _unpack_tar)(archive, dest, origin, limits)
     root, model = _model_in_archive(dest, origin)
-    return _source_at(origin, root, model, database, images)
+    # Inside an archive, never look above the folder it unpacked into.
+    return _source_at(origin, root, model, database, images, top=root.absolute())
 
 
 # ---------------------------------------------------------------- download

@@ -93,10 +93,23 @@ def strip(sfm: SfmMap, spec: StripSpec) -> SfmMap:
     return out
 
 
-def _check_output(out: Path, sfm: SfmMap) -> None:
-    """Refuse an output folder that exists non-empty or lies inside the input."""
+# What `strip` writes: with --force, only a folder holding nothing else may be replaced.
+_WRITTEN = {f"{n}.{e}" for n in ("cameras", "images", "points3D") for e in ("bin", "txt")}
+_WRITTEN |= {"database.db", "rigs.bin", "frames.bin", "rigs.txt", "frames.txt"}
+
+
+def _replaceable(out: Path) -> bool:
+    """Whether `out` is a folder of nothing but a COLMAP model and database (a stripped map)."""
+    return out.is_dir() and all(p.is_file() and p.name in _WRITTEN for p in out.iterdir())
+
+
+def _check_output(out: Path, sfm: SfmMap, force: bool = False) -> None:
+    """Refuse an output folder that exists non-empty (unless forced) or lies inside the input."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(out, "output exists and is not an empty folder")
+        if not force:
+            raise InputError(out, "output exists and is not an empty folder (--force replaces it)")
+        if not _replaceable(out):
+            raise InputError(out, "--force replaces only a folder holding a COLMAP model")
     if sfm.source is not None:
         src = Path(sfm.source.model_dir).resolve()
         target = out.resolve()
@@ -105,11 +118,11 @@ def _check_output(out: Path, sfm: SfmMap) -> None:
             raise InputError(out, "output must not lie inside the input map")
 
 
-def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path) -> None:
+def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False) -> None:
     """Write `strip(sfm, spec)` as a COLMAP model (+ database) in `out`, all or nothing."""
     if sfm.source is None:
         raise ValueError("the map has no source files to strip")
-    _check_output(out, sfm)
+    _check_output(out, sfm, force)
     stripped = strip(sfm, spec)
     source = sfm.source
     rec = read_reconstruction(source.model_dir, source.model_format)
@@ -126,9 +139,13 @@ def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path) -> None:
         (rec.write_binary if source.model_format == "bin" else rec.write_text)(str(tmp))
         if source.database is not None:
             db.copy_database(source.database, tmp / "database.db", drop_descriptors=spec.sift)
+        old = None
         if out.exists():
-            out.rmdir()
+            old = Path(tempfile.mkdtemp(prefix=".sfmaudit-old-", dir=out.parent))
+            out.rename(old / "model")
         tmp.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -509,7 +509,9 @@ def test_scan_without_photos_reports_virtual_views_and_exits_2(tmp_path):
     assert kinds.count("virtual") == 3 and kinds.count("registered") == 6
     assert all(c["scores"] is None for c in summary["cameras"])
     junit = ET.parse(out / "junit.xml").getroot()
-    assert len(junit.findall(".//skipped")) == 10
+    # Each camera is skipped; the map as a whole is an error, as its exit code 2 says.
+    assert len(junit.findall(".//skipped")) == 9
+    assert len(junit.findall(".//error")) == 1 and junit.get("errors") == "1"
 
 
 @pytest.mark.parametrize(
