@@ -473,7 +473,7 @@ def test_scan_human_output(project, tmp_path):
         "--max-cameras",
         "2",
     )
-    assert quiet.out == ""
+    assert quiet.out.count("\n") == 1 and quiet.out.startswith("sfmaudit: PASS")
 
 
 def test_junit_one_case_per_camera(project, tmp_path):
