@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 # As the CLI does (sfmaudit/__init__.py), before numpy loads OpenBLAS: see the note there.
@@ -196,6 +197,54 @@ def time_map(
     return rows
 
 
+def leak_cost(sfm: SfmMap, size: int, cameras: int, models: Path, threads: int) -> dict:
+    """What the leak score adds per camera, timed in one run on the same cameras.
+
+    The scan before the leak score: render, attack, interpolation floor, two SSIMs. Added: the
+    flat references (scored without filtering), re-identification (one embedding per
+    reconstruction, plus the gallery of the map's photos shared by all cameras), and the
+    subset attacks (z+D, z+C, z for a z+D+C map), which `--no-subsets` leaves out.
+    """
+    from sfmaudit.leak import reference_candidates
+    from sfmaudit.plan import Gate, ScanOptions, build_plan
+    from sfmaudit.reidentify import open_gallery
+    from sfmaudit.scores import Target
+
+    options = ScanOptions(size=size, max_cameras=cameras, threads=threads, models_dir=models)
+    plan = build_plan(sfm, [None], replace(options, reid=False), Gate.parse(()))
+    variant = plan.variants[0]
+    start = time.perf_counter()
+    gallery, _ = open_gallery(sfm, models, threads)
+    gallery_s = time.perf_counter() - start
+    sums = {"scan_s": 0.0, "references_s": 0.0, "reid_query_s": 0.0, "subsets_s": 0.0}
+    views = [v for v in plan.views if v.photo is not None]
+    for view in views:
+        photo, note, _ = load_view_photo(view, size)
+        result = scan_view(variant.sfm, view, variant.attack, size, photo, note)
+        sums["scan_s"] += sum(result.timings.values())
+        start = time.perf_counter()
+        reference_candidates(Target.of(photo), variant.colour)
+        sums["references_s"] += time.perf_counter() - start
+        if gallery is not None:
+            start = time.perf_counter()
+            gallery.net.embed([photo])
+            sums["reid_query_s"] += time.perf_counter() - start
+        full = scan_view(variant.sfm, view, variant.attacks, size, photo, note)
+        sums["subsets_s"] += full.timings.get("subsets_s", 0.0)
+    per = {k: v / max(len(views), 1) for k, v in sums.items()}
+    # Each camera's share of the gallery when every registered camera is scanned.
+    per["reid_gallery_s"] = gallery_s / max(len(sfm.images), 1)
+    before = per["scan_s"] - per["references_s"]
+    added = per["references_s"] + per["reid_query_s"] + per["reid_gallery_s"]
+    return {
+        "size": size,
+        "cameras": len(views),
+        "per_camera_s": per,
+        "ratio_references_reid": (before + added) / before,
+        "ratio_with_subsets": (before + added + per["subsets_s"]) / before,
+    }
+
+
 def _row(r: dict) -> str:
     """One table line."""
     p = r["per_camera_s"]
@@ -235,7 +284,7 @@ def main() -> None:
         print(f"networks: {what}; onnxruntime threads: {args.threads or 'all cores'}")
         print(f"peak memory after loading models' code: {peak_rss_mb():.0f} MiB\n")
         print(HEADER)
-        rows = []
+        rows, leak_rows = [], []
         if not args.no_example and EXAMPLE.is_dir():
             start = time.perf_counter()
             with open_source(str(EXAMPLE), progress=False) as source:
@@ -247,6 +296,18 @@ def main() -> None:
                 rows += time_map(
                     "example room", sfm, args.sizes, args.cameras, models, args.threads
                 )
+                if models is not None:
+                    for size in args.sizes:
+                        cost = leak_cost(sfm, size, args.cameras, models, args.threads)
+                        leak_rows.append(cost)
+                        p = cost["per_camera_s"]
+                        print(
+                            f"# leak score at {size}: scan {p['scan_s']:.3f} s/camera, of it "
+                            f"references {p['references_s']:.4f}; re-id {p['reid_query_s']:.3f}"
+                            f" + gallery {p['reid_gallery_s']:.3f}; subsets {p['subsets_s']:.3f}"
+                            f" -> cost x{cost['ratio_references_reid']:.3f} (references + re-id),"
+                            f" x{cost['ratio_with_subsets']:.3f} with subset attacks"
+                        )
         if not args.no_synthetic:
             start = time.perf_counter()
             sfm = synthetic_map(args.points, 200)
@@ -265,7 +326,10 @@ def main() -> None:
             )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(
-        json.dumps({"networks": what, "threads": args.threads, "rows": rows}, indent=2)
+        json.dumps(
+            {"networks": what, "threads": args.threads, "rows": rows, "leak_cost": leak_rows},
+            indent=2,
+        )
     )
     print(
         f"\nseconds per camera, averaged over the timed cameras; peak MiB is the process peak "

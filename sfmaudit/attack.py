@@ -40,6 +40,16 @@ class Attack:
         return variant_key(self.attrs)
 
     @property
+    def name(self) -> str:
+        """How reports name it: 'cascade zDC', or 'interpolation' (colour only)."""
+        return self.kind if self.cascade is None else f"cascade {self.variant}"
+
+    @property
+    def key(self) -> tuple:
+        """What decides its output on given points: two attacks with one key agree."""
+        return (self.kind, self.variant, self.visibility, self.threshold, self.refine)
+
+    @property
     def refine(self) -> bool:
         """Whether RefineNet runs."""
         return self.cascade is not None and self.cascade.refine is not None

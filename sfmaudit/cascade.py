@@ -14,12 +14,17 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import data_dir
 from .errors import InputError
 from .render import FeatureMap
+
+if TYPE_CHECKING:
+    import onnxruntime
 
 NETS = ("visib", "coarse", "refine")
 ATTRIBUTE_ORDER = ("z", "D", "C")
@@ -156,12 +161,42 @@ def load_manifest(models_dir: Path) -> Manifest | None:
     return Manifest(path, entries)
 
 
+def _onnxruntime() -> ModuleType:
+    """onnxruntime, imported with its telemetry off.
+
+    onnxruntime 1.2x+ starts 1DS telemetry when it is imported: it writes `$TMPDIR/.ses` and
+    `~/.cache/Microsoft/DeveloperTools/.onnxruntime/` and may upload events. Only the environment
+    variable, set before the first import, stops all of it; disable_telemetry_events() covers
+    an onnxruntime some other module imported first.
+    """
+    os.environ["ORT_DISABLE_TELEMETRY"] = "1"
+    import onnxruntime as ort  # deferred: only scans with a model pay for the import
+
+    if hasattr(ort, "disable_telemetry_events"):
+        ort.disable_telemetry_events()
+    return ort
+
+
+def ort_session(path: Path, threads: int) -> onnxruntime.InferenceSession:
+    """A CPU onnxruntime session of the model at `path`, telemetry off, an InputError if bad."""
+    ort = _onnxruntime()
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(0, threads)
+    options.inter_op_num_threads = 1
+    # An arena per session keeps each net's peak activations (GBs at 512²) for good;
+    # without it, three sessions need one net's peak, at no measurable cost in speed.
+    options.enable_cpu_mem_arena = False
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own unrelated exception types
+        raise InputError(path, f"onnxruntime cannot load the model: {e}") from None
+
+
 class Network:
     """One ONNX model in one onnxruntime session, checked against the manifest's sha256."""
 
     def __init__(self, entry: ModelEntry, threads: int = 0):
-        import onnxruntime as ort  # deferred: only scans with a model pay for the import
-
         if not entry.path.is_file():
             raise InputError(entry.path, "model file listed in the manifest is missing")
         actual = sha256_file(entry.path)
@@ -169,19 +204,7 @@ class Network:
             raise InputError(
                 entry.path, f"sha256 mismatch: manifest says {entry.sha256}, file is {actual}"
             )
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = max(0, threads)
-        options.inter_op_num_threads = 1
-        # An arena per session keeps each net's peak activations (GBs at 512²) for good;
-        # without it, three sessions need one net's peak, at no measurable cost in speed.
-        options.enable_cpu_mem_arena = False
-        options.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(
-                str(entry.path), options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as e:  # onnxruntime raises its own unrelated exception types
-            raise InputError(entry.path, f"onnxruntime cannot load the model: {e}") from None
+        self.session = ort_session(entry.path, threads)
         self.entry = entry
         self.inputs = [i.name for i in self.session.get_inputs()]
         outputs = [o.name for o in self.session.get_outputs()]
@@ -276,23 +299,39 @@ class Cascade:
         """Per-pixel probability that the point there is visible, (H, W) float32."""
         if self.visib is None:
             raise RuntimeError("no VisibNet loaded")
-        logit = self.visib(fm.channels(self.attrs)[None])
-        return sigmoid(logit[0, 0])
+        h, w = fm.depth.shape
+        logit = self.visib(self._padded(fm.channels(self.attrs)[None]))
+        return sigmoid(logit[0, 0, :h, :w])
 
     def reconstruct(self, fm: FeatureMap, timings: dict[str, float] | None = None) -> np.ndarray:
         """(H, W, 3) image in [0, 1] from the (already visibility-filtered) feature map."""
         timings = {} if timings is None else timings
-        features = fm.channels(self.attrs)[None]
+        h, w = fm.depth.shape
+        features = self._padded(fm.channels(self.attrs)[None])
         start = time.perf_counter()
         coarse = self.coarse(features)
         timings["coarse_s"] = time.perf_counter() - start
         if self.refine is None:
-            return to_image(coarse)
+            return to_image(coarse[:, :, :h, :w])
         start = time.perf_counter()
         # RefineNet sees the same filtered features plus CoarseNet's raw tanh output.
         refined = self.refine(features, coarse)
         timings["refine_s"] = time.perf_counter() - start
-        return to_image(refined)
+        return to_image(refined[:, :, :h, :w])
+
+    def _padded(self, features: np.ndarray) -> np.ndarray:
+        """Features padded with empty pixels to the nets' size multiple (any frame fits)."""
+        multiple = max(e.size_multiple for e in self.entries)
+        _, _, h, w = features.shape
+        pad_h, pad_w = -h % multiple, -w % multiple
+        if not pad_h and not pad_w:
+            return features
+        # Empty pixels: depth 0, descriptor and colour -1 (render.py's layout).
+        empty = np.full((1, features.shape[1], 1, 1), -1.0, features.dtype)
+        empty[:, 0] = 0.0
+        out = np.broadcast_to(empty, (1, features.shape[1], h + pad_h, w + pad_w)).copy()
+        out[:, :, :h, :w] = features
+        return out
 
 
 def load_cascade(

@@ -1,12 +1,17 @@
-"""COLMAP model files: pycolmap for cameras and poses, a vectorised reader for the points.
+"""COLMAP model files, parsed strictly into NumPy arrays before anything else sees them.
 
-Iterating pycolmap's Point3D objects costs ~15 s per million points, so points3D is parsed
-straight into NumPy arrays; the parsers also pin truncation and corruption on the exact file.
+pycolmap's readers trust the counts in a file: a truncated cameras.bin reads as a 1x1 camera, a
+name cut short makes images.bin allocate without bound. These readers check every count against
+the bytes left, every name terminator and trailing bytes, and name the file and the record.
+Iterating pycolmap's objects costs ~15 s per million points, so points3D and the observations in
+images are parsed straight into arrays; pycolmap only builds the Camera objects.
 """
 
 from __future__ import annotations
 
+import re
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +22,25 @@ from .errors import InputError
 
 _POINT_HEAD = 51  # uint64 id, 3 double xyz, 3 uint8 rgb, double error, uint64 track length
 _U64 = struct.Struct("<Q")
+_CAMERA_HEAD = struct.Struct("<IiQQ")  # camera_id, model_id, width, height
+_IMAGE_HEAD = 64  # uint32 image_id, 4 double quaternion, 3 double translation, uint32 camera_id
+_IMAGE_MIN = _IMAGE_HEAD + 1 + 8  # a record with an empty name and no points2D
+_POINT2D = 24  # double x, double y, int64 point3D_id
+MODEL_FILES = ("cameras", "images", "points3D")
+
+
+def _model_params() -> dict[int, tuple[pycolmap.CameraModelId, int]]:
+    """COLMAP camera model id -> (model, number of parameters), from pycolmap itself."""
+    out = {}
+    for model in pycolmap.CameraModelId.__members__.values():
+        if model != pycolmap.CameraModelId.INVALID:
+            cam = pycolmap.Camera.create_from_model_id(1, model, 1.0, 1, 1)
+            out[int(model)] = (model, len(cam.params))
+    return out
+
+
+_MODELS = _model_params()
+_MODEL_BY_NAME = {model.name: model_id for model_id, (model, _) in _MODELS.items()}
 
 
 @dataclass(frozen=True)
@@ -32,31 +56,79 @@ class PointArrays:
     track_point2D_idxs: np.ndarray  # (E,) int64
 
 
-def _gather(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
-    """Rows of `width` bytes starting at `starts`, as a contiguous (len, width) uint8 array."""
-    return buf[starts[:, None] + np.arange(width)]
+@dataclass(frozen=True)
+class ImageArrays:
+    """images as arrays; observations in CSR form (points2D of image k: offsets[k:k+2])."""
+
+    image_ids: np.ndarray  # (M,) int64
+    camera_ids: np.ndarray  # (M,) int64
+    quaternions: np.ndarray  # (M, 4) float64, w x y z as stored (not normalised)
+    translations: np.ndarray  # (M, 3) float64
+    names: list[bytes]  # as stored: neither decoded nor checked
+    points2D_offsets: np.ndarray  # (M + 1,) int64
+    points2D_xy: np.ndarray  # (P, 2) float32, keypoint positions in pixels
+    points2D_point3D_ids: np.ndarray  # (P,) int64, -1 where the keypoint has no 3D point
+
+    def __len__(self) -> int:
+        """Number of images."""
+        return len(self.image_ids)
+
+
+@dataclass(frozen=True)
+class ColmapModel:
+    """Cameras and images of one model, read and cross-checked; points3D is read on its own."""
+
+    model_dir: Path
+    fmt: str  # "bin" or "txt"
+    cameras: dict[int, pycolmap.Camera]
+    images: ImageArrays
+
+    def path(self, name: str) -> Path:
+        """The file of `name` ("cameras", "images", "points3D") in this model."""
+        return self.model_dir / f"{name}.{self.fmt}"
+
+
+def _read(path: Path) -> bytes:
+    """The bytes of `path`, an OSError as an InputError."""
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise InputError(path, f"cannot read ({e.strerror or e})") from None
+
+
+def _count(data: bytes, path: Path, what: str, min_record: int) -> int:
+    """The record count at the head of a binary file, refused when the file cannot hold it."""
+    if len(data) < 8:
+        raise InputError(path, f"truncated: no {what} count")
+    (n,) = _U64.unpack_from(data, 0)
+    room = (len(data) - 8) // min_record
+    if n > room:
+        raise InputError(path, f"truncated or corrupt: header says {n} {what}s, room for {room}")
+    return n
+
+
+def _end(path: Path, off: int, size: int, what: str) -> None:
+    """Refuse bytes left after the last record."""
+    if off != size:
+        raise InputError(path, f"{size - off} trailing bytes after the last {what}")
 
 
 def read_points3D_bin(path: Path) -> PointArrays:
     """Parse points3D.bin, raising InputError on truncation or trailing bytes."""
-    data = path.read_bytes()
-    if len(data) < 8:
-        raise InputError(path, "truncated: no point count")
-    (n,) = _U64.unpack_from(data, 0)
-    if n > (len(data) - 8) // _POINT_HEAD:
-        raise InputError(path, f"truncated: header says {n} points, file holds fewer")
+    data = _read(path)
+    n = _count(data, path, "point", _POINT_HEAD)
     starts = np.empty(n, np.int64)
     lengths = np.empty(n, np.int64)
     off, size = 8, len(data)
     for i in range(n):  # records have variable length: only this walk is sequential
         if off + _POINT_HEAD > size:
-            raise InputError(path, f"truncated at point {i} of {n}")
-        starts[i] = off
-        lengths[i] = length = _U64.unpack_from(data, off + 43)[0]
+            raise InputError(path, f"truncated in point {i + 1} of {n}")
+        length = _U64.unpack_from(data, off + 43)[0]
+        if length > (size - off - _POINT_HEAD) // 8:
+            raise InputError(path, f"truncated in the track of point {i + 1} of {n}")
+        starts[i], lengths[i] = off, length
         off += _POINT_HEAD + 8 * length
-    if off != size:
-        problem = f"truncated in the track of point {n - 1}" if off > size else "trailing bytes"
-        raise InputError(path, problem)
+    _end(path, off, size, "point")
     buf = np.frombuffer(data, np.uint8)
     head = _gather(buf, starts, _POINT_HEAD)
     offsets = np.zeros(n + 1, np.int64)
@@ -72,6 +144,11 @@ def read_points3D_bin(path: Path) -> PointArrays:
         track_image_ids=elements[:, 0].astype(np.int64),
         track_point2D_idxs=elements[:, 1].astype(np.int64),
     )
+
+
+def _gather(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
+    """Rows of `width` bytes starting at `starts`, as a contiguous (len, width) uint8 array."""
+    return buf[starts[:, None] + np.arange(width)]
 
 
 def read_points3D_txt(path: Path) -> PointArrays:
@@ -128,55 +205,294 @@ def read_points3D(model_dir: Path, fmt: str) -> PointArrays:
     return points
 
 
-def _blame_binary_file(model_dir: Path) -> tuple[Path, str] | None:
-    """Find a truncated model file to name when pycolmap's own error is vague."""
-    try:
-        read_points3D_bin(model_dir / "points3D.bin")
-    except InputError as e:
-        return Path(e.path), e.problem
-    cams = model_dir / "cameras.bin"
-    data = cams.read_bytes()
-    try:
-        (n,) = _U64.unpack_from(data, 0)
-        off = 8
-        for _ in range(n):
-            _, model_id, _, _ = struct.unpack_from("<iiQQ", data, off)
-            model = pycolmap.CameraModelId(model_id)
-            num_params = len(pycolmap.Camera.create_from_model_id(1, model, 1.0, 1, 1).params)
-            off += 24 + 8 * num_params
-        if off != len(data):
-            return cams, "truncated" if off > len(data) else "trailing bytes"
-    except (struct.error, ValueError, TypeError):
-        return cams, "truncated or corrupt"
-    imgs = model_dir / "images.bin"
-    data = imgs.read_bytes()
-    try:
-        (n,) = _U64.unpack_from(data, 0)
-        off = 8
-        for _ in range(n):
-            off += 4 + 56 + 4
-            end = data.index(b"\0", off)
-            (num_points2D,) = _U64.unpack_from(data, end + 1)
-            off = end + 9 + 24 * num_points2D
-        if off != len(data):
-            return imgs, "truncated" if off > len(data) else "trailing bytes"
-    except (struct.error, ValueError):
-        return imgs, "truncated or corrupt"
+def _camera(path: Path, where: str, cameras: dict, head: tuple, params: np.ndarray) -> None:
+    """Add one parsed camera to `cameras`, refusing a duplicate id."""
+    camera_id, model_id, width, height = head
+    if camera_id in cameras:
+        raise InputError(path, f"{where}: duplicate camera_id {camera_id}")
+    model = _MODELS[model_id][0]
+    cameras[camera_id] = pycolmap.Camera(
+        camera_id=camera_id, model=model, width=width, height=height, params=params
+    )
+
+
+def read_cameras_bin(path: Path) -> dict[int, pycolmap.Camera]:
+    """Parse cameras.bin: every record checked against the bytes left, before it is read."""
+    data = _read(path)
+    n = _count(data, path, "camera", _CAMERA_HEAD.size)
+    cameras: dict[int, pycolmap.Camera] = {}
+    off, size = 8, len(data)
+    for i in range(n):
+        where = f"camera {i + 1} of {n}"
+        if off + _CAMERA_HEAD.size > size:
+            raise InputError(path, f"truncated in {where}")
+        head = _CAMERA_HEAD.unpack_from(data, off)
+        if head[1] not in _MODELS:
+            raise InputError(path, f"{where}: unknown camera model id {head[1]}")
+        num_params = _MODELS[head[1]][1]
+        off += _CAMERA_HEAD.size
+        if off + 8 * num_params > size:
+            raise InputError(path, f"truncated in {where} (parameters)")
+        params = np.frombuffer(data, "<f8", num_params, off).astype(np.float64)
+        _camera(path, where, cameras, head, params)
+        off += 8 * num_params
+    _end(path, off, size, "camera")
+    return cameras
+
+
+def _walk_images(data: bytes, path: Path, n: int) -> tuple[list[int], list[int], list[int]]:
+    """Record starts, name ends (the NUL) and points2D counts of the n images in images.bin."""
+    starts, name_ends, counts = [], [], []
+    off, size = 8, len(data)
+    for i in range(n):  # names have variable length: only this walk is sequential
+        where = f"image {i + 1} of {n}"
+        if off + _IMAGE_HEAD > size:
+            raise InputError(path, f"truncated in {where} (pose)")
+        end = data.find(b"\0", off + _IMAGE_HEAD)
+        if end < 0:
+            raise InputError(path, f"truncated in {where} (name: no terminator)")
+        if end + 9 > size:
+            raise InputError(path, f"truncated in {where} (points2D count)")
+        (count,) = _U64.unpack_from(data, end + 1)
+        if count > (size - end - 9) // _POINT2D:
+            raise InputError(path, f"truncated in {where} (points2D: {count} declared)")
+        starts.append(off)
+        name_ends.append(end)
+        counts.append(count)
+        off = end + 9 + _POINT2D * count
+    _end(path, off, size, "image")
+    return starts, name_ends, counts
+
+
+def read_images_bin(path: Path) -> ImageArrays:
+    """Parse images.bin: counts, name terminators and size checked before anything is read."""
+    data = _read(path)
+    n = _count(data, path, "image", _IMAGE_MIN)
+    starts, name_ends, counts = _walk_images(data, path, n)
+    offsets = np.zeros(n + 1, np.int64)
+    np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
+    xy = np.empty((int(offsets[-1]), 2), np.float32)
+    point3D_ids = np.empty(int(offsets[-1]), np.int64)
+    for k, (end, count) in enumerate(zip(name_ends, counts, strict=True)):
+        lo, hi = offsets[k], offsets[k + 1]
+        xy[lo:hi] = np.frombuffer(data, "<f8", 3 * count, end + 9).reshape(count, 3)[:, :2]
+        point3D_ids[lo:hi] = np.frombuffer(data, "<i8", 3 * count, end + 9)[2::3]
+    head = _gather(np.frombuffer(data, np.uint8), np.asarray(starts, np.int64), _IMAGE_HEAD)
+    poses = head[:, 4:60].copy().view("<f8")
+    return ImageArrays(
+        image_ids=head[:, 0:4].copy().view("<u4").ravel().astype(np.int64),
+        camera_ids=head[:, 60:64].copy().view("<u4").ravel().astype(np.int64),
+        quaternions=poses[:, :4],
+        translations=poses[:, 4:],
+        names=[data[s + _IMAGE_HEAD : e] for s, e in zip(starts, name_ends, strict=True)],
+        points2D_offsets=offsets,
+        points2D_xy=xy,
+        points2D_point3D_ids=point3D_ids,
+    )
+
+
+def _text_lines(path: Path) -> list[tuple[int, bytes]]:
+    """(line number, line) of a text model file, undecoded: names need not be UTF-8."""
+    return list(enumerate(_read(path).splitlines(), 1))
+
+
+def _declared(lines: list[tuple[int, bytes]], what: str) -> int | None:
+    """The count COLMAP writes in its header comment ('# Number of cameras: 3'), if any."""
+    pattern = re.compile(rb"#\s*Number of " + what.encode() + rb"s:\s*(\d+)")
+    for _, line in lines:
+        if not line.startswith(b"#"):
+            return None
+        found = pattern.match(line)
+        if found:
+            return int(found.group(1))
     return None
 
 
-def read_reconstruction(model_dir: Path, fmt: str) -> pycolmap.Reconstruction:
-    """pycolmap's reading of the model, its failures turned into an InputError naming a file."""
-    for name in ("cameras", "images", "points3D"):
+def _check_declared(path: Path, lines: list[tuple[int, bytes]], found: int, what: str) -> None:
+    """A text file holding other than the records its header comment announces was cut."""
+    declared = _declared(lines, what)
+    if declared is not None and declared != found:
+        raise InputError(path, f"truncated: the header says {declared} {what}s, found {found}")
+
+
+def _uint(token: bytes, what: str, bits: int = 32) -> int:
+    """A non-negative integer field that fits COLMAP's type."""
+    value = int(token)
+    if not 0 <= value < 1 << bits:
+        raise ValueError(f"{what} {value} out of range")
+    return value
+
+
+def _camera_fields(parts: list[bytes]) -> tuple[tuple, np.ndarray]:
+    """(camera_id, model_id, width, height) and the parameters of one cameras.txt line."""
+    if len(parts) < 4:
+        raise ValueError("want CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]")
+    model = parts[1].decode("ascii", "replace")
+    model_id = _MODEL_BY_NAME.get(model, int(model) if model.isdigit() else -1)
+    if model_id not in _MODELS:
+        raise ValueError(f"unknown camera model {model[:40]!r}")
+    width, height = _uint(parts[2], "width", 64), _uint(parts[3], "height", 64)
+    params = np.array([float(v) for v in parts[4:]], np.float64)
+    if len(params) != _MODELS[model_id][1]:
+        raise ValueError(f"{model} takes {_MODELS[model_id][1]} parameters, got {len(params)}")
+    return (_uint(parts[0], "camera_id"), model_id, width, height), params
+
+
+def read_cameras_txt(path: Path) -> dict[int, pycolmap.Camera]:
+    """Parse cameras.txt, raising InputError naming the bad line."""
+    cameras: dict[int, pycolmap.Camera] = {}
+    lines = _text_lines(path)
+    for lineno, line in lines:
+        if line.startswith(b"#") or not line.strip():
+            continue
+        try:
+            head, params = _camera_fields(line.split())
+        except (ValueError, OverflowError) as e:
+            raise InputError(path, f"line {lineno}: {e}") from None
+        _camera(path, f"line {lineno}", cameras, head, params)
+    _check_declared(path, lines, len(cameras), "camera")
+    return cameras
+
+
+def _image_fields(line: bytes) -> tuple[tuple[int, int], list[float], bytes]:
+    """(image_id, camera_id), qw qx qy qz tx ty tz and the name of one images.txt pose line."""
+    parts = line.split(maxsplit=9)
+    if len(parts) < 10:
+        raise ValueError("want IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME")
+    pose = [float(v) for v in parts[1:8]]
+    ids = (_uint(parts[0], "image_id"), _uint(parts[8], "camera_id"))
+    return ids, pose, parts[9].rstrip()
+
+
+def _points2D_fields(line: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) positions and (K,) point3D_ids of one images.txt POINTS2D line."""
+    values = np.array(line.split(), dtype=np.bytes_)
+    if len(values) % 3:
+        raise ValueError(f"POINTS2D holds {len(values)} values, not (X, Y, POINT3D_ID) triples")
+    values = values.reshape(-1, 3)
+    return values[:, :2].astype(np.float64).astype(np.float32), values[:, 2].astype(np.int64)
+
+
+def _image_records(path: Path, lines: list[tuple[int, bytes]]) -> Iterator[tuple]:
+    """(pose line number, pose line, points line number, points line) of each image."""
+    pending = None
+    for lineno, line in lines:
+        if pending is not None:  # the POINTS2D line follows, even when it is empty
+            yield *pending, lineno, line
+            pending = None
+        elif line.strip() and not line.startswith(b"#"):
+            pending = (lineno, line)
+    if pending is not None:
+        raise InputError(path, f"line {pending[0]}: truncated: the image has no POINTS2D line")
+
+
+def read_images_txt(path: Path) -> ImageArrays:
+    """Parse images.txt (two lines per image), raising InputError naming the bad line."""
+    ids, poses, names, xys, point3D_ids = [], [], [], [], []
+    lines = _text_lines(path)
+    for lineno, line, points_lineno, points_line in _image_records(path, lines):
+        try:
+            image_ids, pose, name = _image_fields(line)
+            lineno = points_lineno  # from here on, a failure is on the POINTS2D line
+            xy, pids = _points2D_fields(points_line)
+        except (ValueError, OverflowError) as e:
+            raise InputError(path, f"line {lineno}: {e}") from None
+        ids.append(image_ids)
+        poses.append(pose)
+        names.append(name)
+        xys.append(xy)
+        point3D_ids.append(pids)
+    _check_declared(path, lines, len(ids), "image")
+    offsets = np.zeros(len(ids) + 1, np.int64)
+    np.cumsum([len(p) for p in point3D_ids], out=offsets[1:])
+    pose_array = np.asarray(poses, np.float64).reshape(-1, 7)
+    id_array = np.asarray(ids, np.int64).reshape(-1, 2)
+    return ImageArrays(
+        image_ids=id_array[:, 0],
+        camera_ids=id_array[:, 1],
+        quaternions=pose_array[:, :4],
+        translations=pose_array[:, 4:],
+        names=names,
+        points2D_offsets=offsets,
+        points2D_xy=np.concatenate(xys) if xys else np.zeros((0, 2), np.float32),
+        points2D_point3D_ids=np.concatenate(point3D_ids) if xys else np.zeros(0, np.int64),
+    )
+
+
+def _check_images(path: Path, images: ImageArrays, cameras: dict[int, pycolmap.Camera]) -> None:
+    """Unique image ids, each image's camera present."""
+    ids, first = np.unique(images.image_ids, return_index=True)
+    if len(ids) != len(images):
+        dup = np.setdiff1d(np.arange(len(images)), first)[0]
+        raise InputError(path, f"duplicate image_id {images.image_ids[dup]} (image {dup + 1})")
+    missing = ~np.isin(images.camera_ids, np.fromiter(cameras, np.int64, len(cameras)))
+    if missing.any():
+        k = int(np.flatnonzero(missing)[0])
+        raise InputError(
+            path,
+            f"image {k + 1} of {len(images)} (image_id {images.image_ids[k]}) refers to "
+            f"camera_id {images.camera_ids[k]}, absent from cameras.{path.suffix[1:]}",
+        )
+
+
+def _keypoint_counts(images: ImageArrays, image_ids: np.ndarray) -> np.ndarray:
+    """Number of points2D of each image in `image_ids`; -1 for an id that is not an image."""
+    counts = np.diff(images.points2D_offsets)
+    if len(images) == 0:
+        return np.full(len(image_ids), -1, np.int64)
+    top = int(images.image_ids.max())
+    if top < 4 * len(images) + 1024:  # ids are nearly dense (as COLMAP writes them): a table
+        table = np.full(top + 2, -1, np.int64)
+        table[images.image_ids] = counts
+        return table[np.clip(image_ids, -1, top + 1)]
+    order = np.argsort(images.image_ids)
+    pos = np.minimum(np.searchsorted(images.image_ids[order], image_ids), len(order) - 1)
+    return np.where(images.image_ids[order][pos] == image_ids, counts[order][pos], -1)
+
+
+def check_tracks(path: Path, points: PointArrays, images: ImageArrays) -> None:
+    """Every track element must name an image of the model and one of that image's keypoints."""
+    counts = _keypoint_counts(images, points.track_image_ids)
+    unknown = counts < 0
+    if unknown.any():
+        image_id = points.track_image_ids[unknown][0]
+        raise InputError(path, f"a track refers to image_id {image_id}, absent from the images")
+    beyond = points.track_point2D_idxs >= counts
+    if beyond.any():
+        e = int(np.flatnonzero(beyond)[0])
+        raise InputError(
+            path,
+            f"a track refers to keypoint {points.track_point2D_idxs[e]} of image_id "
+            f"{points.track_image_ids[e]}, which has {counts[e]}",
+        )
+
+
+def check_present(model_dir: Path, fmt: str) -> None:
+    """All three model files must be there."""
+    for name in MODEL_FILES:
         if not (model_dir / f"{name}.{fmt}").is_file():
             raise InputError(model_dir / f"{name}.{fmt}", "missing")
+
+
+def read_model(model_dir: Path, fmt: str) -> ColmapModel:
+    """Cameras and images of the model in `model_dir`, structurally validated (one read each)."""
+    check_present(model_dir, fmt)
+    cameras_path, images_path = model_dir / f"cameras.{fmt}", model_dir / f"images.{fmt}"
+    binary = fmt == "bin"
+    cameras = (read_cameras_bin if binary else read_cameras_txt)(cameras_path)
+    images = (read_images_bin if binary else read_images_txt)(images_path)
+    _check_images(images_path, images, cameras)
+    return ColmapModel(model_dir, fmt, cameras, images)
+
+
+def read_reconstruction(model_dir: Path, fmt: str) -> pycolmap.Reconstruction:
+    """pycolmap's reading of the model, only once the strict readers have passed every file."""
+    model = read_model(model_dir, fmt)
+    check_tracks(model.path("points3D"), read_points3D(model_dir, fmt), model.images)
     try:
         rec = pycolmap.Reconstruction()
         (rec.read_binary if fmt == "bin" else rec.read_text)(str(model_dir))
     except (RuntimeError, ValueError, IndexError, TypeError) as e:
-        blamed = _blame_binary_file(model_dir) if fmt == "bin" else None
-        if blamed:
-            raise InputError(*blamed) from None
         reason = str(e).split("]", 1)[-1].strip() or type(e).__name__
         raise InputError(model_dir, f"corrupt COLMAP model ({reason})") from None
     return rec

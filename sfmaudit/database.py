@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sqlite3
 import urllib.parse
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,15 +77,21 @@ def _blob_to_descriptors(
     path: Path, image_id: int, rows: int, cols: int, blob: bytes
 ) -> np.ndarray:
     """Decode one descriptors blob as uint8 (rows, cols), refusing a size mismatch."""
-    if blob is None or rows == 0:
+    if _descriptor_count(path, image_id, rows, cols, None if blob is None else len(blob)) == 0:
         return np.zeros((0, 128), np.uint8)
-    if cols != 128 or len(blob) != rows * cols:
+    return np.frombuffer(blob, np.uint8).reshape(rows, cols)
+
+
+def _descriptor_count(path: Path, image_id: int, rows: int, cols: int, size: int | None) -> int:
+    """Descriptors in a blob of `size` bytes (None: NULL) said to hold rows x cols uint8 SIFT."""
+    if size is None or rows == 0:
+        return 0
+    if cols != 128 or size != rows * cols:
         raise InputError(
             path,
-            f"descriptors of image_id {image_id} are not uint8 SIFT: "
-            f"{rows}x{cols} in {len(blob)} bytes",
+            f"descriptors of image_id {image_id} are not uint8 SIFT: {rows}x{cols} in {size} bytes",
         )
-    return np.frombuffer(blob, np.uint8).reshape(rows, cols)
+    return rows
 
 
 def read_descriptors(path: Path, image_ids: set[int] | None = None) -> dict[int, np.ndarray]:
@@ -104,6 +110,52 @@ def read_descriptors(path: Path, image_ids: set[int] | None = None) -> dict[int,
                 continue
             out[image_id] = _blob_to_descriptors(path, image_id, rows, cols, blob)
     return out
+
+
+def _descriptor_query(conn: sqlite3.Connection, path: Path, columns: str) -> tuple[str, bool]:
+    """SELECT `columns` (+ type, where the schema has it) FROM descriptors, and whether it has."""
+    tables = _tables(conn)
+    _require(path, tables, "descriptors", {"image_id", "rows", "cols", "data"})
+    has_type = "type" in tables["descriptors"]
+    return f"SELECT {columns}{', type' if has_type else ''} FROM descriptors", has_type
+
+
+def read_descriptor_counts(path: Path, image_ids: set[int] | None = None) -> dict[int, int]:
+    """image_id -> number of SIFT descriptors, each checked as read_descriptors does, no blob read.
+
+    SQLite answers length() of a blob from its record header, so this costs no descriptor bytes.
+    """
+    out: dict[int, int] = {}
+    with connect_readonly(path) as conn:
+        query, has_type = _descriptor_query(conn, path, "image_id, rows, cols, length(data)")
+        for row in conn.execute(query):
+            image_id = int(row[0])
+            if (image_ids is not None and image_id not in image_ids) or (
+                has_type and row[4] != SIFT_TYPE
+            ):
+                continue
+            size = None if row[3] is None else int(row[3])
+            out[image_id] = _descriptor_count(path, image_id, int(row[1]), int(row[2]), size)
+    return out
+
+
+def iter_descriptors(path: Path, image_ids: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
+    """(image_id, uint8 (rows, 128) SIFT descriptors) of each of `image_ids` that has them.
+
+    One blob is fetched per step, so a caller that takes its rows and drops the table holds one
+    image's descriptors at a time, not the database's.
+    """
+    with connect_readonly(path) as conn:
+        query, has_type = _descriptor_query(conn, path, "rows, cols, data")
+        query += " WHERE image_id = ?"
+        for image_id in image_ids:
+            row = conn.execute(query, (int(image_id),)).fetchone()
+            if row is None or (has_type and row[3] != SIFT_TYPE):
+                continue
+            yield (
+                int(image_id),
+                _blob_to_descriptors(path, int(image_id), int(row[0]), int(row[1]), row[2]),
+            )
 
 
 def count_rows(path: Path, table: str) -> int:
@@ -127,3 +179,81 @@ def copy_database(src: Path, dst: Path, drop_descriptors: bool = False) -> None:
                 out.execute("VACUUM")  # freed pages would otherwise still hold the descriptors
         finally:
             out.close()
+
+
+_BATCH = 256  # image ids per `IN (...)` query: well under SQLite's 999-parameter floor
+
+
+def _batches(ids: list[int]) -> Iterator[list[int]]:
+    """`ids` in slices of at most _BATCH."""
+    for start in range(0, len(ids), _BATCH):
+        yield ids[start : start + _BATCH]
+
+
+def read_keypoint_descriptors(
+    path: Path, image_ids: np.ndarray, point2D_idxs: np.ndarray
+) -> np.ndarray:
+    """uint8 (E, 128) SIFT descriptors of keypoints (database image_id, keypoint index)."""
+    image_ids = np.asarray(image_ids, np.int64)
+    point2D_idxs = np.asarray(point2D_idxs, np.int64)
+    out = np.zeros((len(image_ids), 128), np.uint8)
+    order = np.argsort(image_ids, kind="stable")
+    unique, starts, counts = np.unique(image_ids[order], return_index=True, return_counts=True)
+    where = {int(i): order[s : s + c] for i, s, c in zip(unique, starts, counts, strict=True)}
+    with connect_readonly(path) as conn:
+        tables = _tables(conn)
+        _require(path, tables, "descriptors", {"image_id", "rows", "cols", "data"})
+        has_type = "type" in tables["descriptors"]
+        columns = "image_id, rows, cols, data" + (", type" if has_type else "")
+        found: set[int] = set()
+        for ids in _batches(sorted(where)):
+            marks = ",".join("?" * len(ids))
+            sql = f"SELECT {columns} FROM descriptors WHERE image_id IN ({marks})"
+            for row in conn.execute(sql, ids):
+                image_id = int(row[0])
+                if has_type and row[4] != SIFT_TYPE:
+                    continue
+                table = _blob_to_descriptors(path, image_id, int(row[1]), int(row[2]), row[3])
+                rows = where[image_id]
+                wanted = point2D_idxs[rows]
+                if len(wanted) and (wanted.min() < 0 or wanted.max() >= len(table)):
+                    raise InputError(
+                        path,
+                        f"image_id {image_id} has {len(table)} descriptors, "
+                        f"keypoint {int(wanted.max())} was asked for",
+                    )
+                out[rows] = table[wanted]
+                found.add(image_id)
+    missing = sorted(set(where) - found)
+    if missing:
+        raise InputError(path, f"no SIFT descriptors for image_id {missing[0]}")
+    return out
+
+
+def keypoint_counts(path: Path) -> dict[int, int]:
+    """image_id -> number of keypoints stored."""
+    with connect_readonly(path) as conn:
+        _require(path, _tables(conn), "keypoints", {"image_id", "rows"})
+        return {int(i): int(r) for i, r in conn.execute("SELECT image_id, rows FROM keypoints")}
+
+
+def read_keypoints(path: Path, image_ids: set[int]) -> dict[int, np.ndarray]:
+    """image_id -> float32 (rows, cols) keypoints: x, y and (cols 4) scale, angle or (6) affine."""
+    out: dict[int, np.ndarray] = {}
+    with connect_readonly(path) as conn:
+        _require(path, _tables(conn), "keypoints", {"image_id", "rows", "cols", "data"})
+        for ids in _batches(sorted(image_ids)):
+            marks = ",".join("?" * len(ids))
+            sql = f"SELECT image_id, rows, cols, data FROM keypoints WHERE image_id IN ({marks})"
+            for image_id, rows, cols, blob in conn.execute(sql, ids):
+                if not rows or blob is None:
+                    out[int(image_id)] = np.zeros((0, cols or 2), np.float32)
+                    continue
+                if cols not in (2, 4, 6) or len(blob) != rows * cols * 4:
+                    raise InputError(
+                        path,
+                        f"keypoints of image_id {image_id} are not float32 COLMAP keypoints: "
+                        f"{rows}x{cols} in {len(blob)} bytes",
+                    )
+                out[int(image_id)] = np.frombuffer(blob, np.float32).reshape(rows, cols)
+    return out

@@ -10,17 +10,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scores import Scores
+from .leak import bootstrap_ci
 
+# Per-camera metrics: the paper's scores, the leak scores (leak = SSIM-based, see leak.py) and
+# re-identification hits (1 when the reconstruction finds its photo in the top 1 / top 5).
 METRICS = ("ssim", "mae", "psnr")
-AGGREGATES = ("mean", "median", "worst")
+LEAK_METRICS = ("leak", "leak_mae", "reid_top1", "reid_top5")
+ALL_METRICS = METRICS + LEAK_METRICS
+# upper/lower: the bounds of the confidence interval of the mean over the sampled cameras.
+AGGREGATES = ("mean", "median", "worst", "upper", "lower")
 # Which direction means "more of the scene leaked": structure and signal up, error down.
-LEAK_HIGH = {"ssim": True, "psnr": True, "mae": False}
-# Why these defaults: Pittaluga et al.'s best z+D+C reconstructions score SSIM about 0.45 on
-# MegaDepth and are recognisable scenes. A mean above 0.5 means the map leaks at least that much
-# on average; 0.5 rather than 0.45 leaves a margin for flat, textureless photos, which even a grey
-# guess matches moderately well. Any single view above 0.7 is close to a photograph of that place.
-DEFAULT_FAIL_ON = ("ssim>0.5", "worst_ssim>0.7")
+LEAK_HIGH = {"ssim": True, "psnr": True, "mae": False} | {m: True for m in LEAK_METRICS}
+# The default gate is on the leak, not on the photo; calibrated in bench/results/leak.md.
+DEFAULT_FAIL_ON = ("leak>0.2", "reid_top1>0.5")
 _OPS: dict[str, Callable[[float, float], bool]] = {
     ">=": operator.ge,
     "<=": operator.le,
@@ -28,8 +30,8 @@ _OPS: dict[str, Callable[[float, float], bool]] = {
     "<": operator.lt,
 }
 _EXPR = re.compile(
-    r"^\s*(?:(mean|median|worst)_)?(ssim|mae|psnr)\s*(>=|<=|>|<)\s*"
-    r"([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*$",
+    r"^\s*(?:(mean|median|worst|upper)_)?(ssim|mae|psnr|leak_mae|leak|reid_top1|reid_top5)"
+    r"\s*(>=|<=|>|<)\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*$",
     re.IGNORECASE,  # `SSIM>0.5` is how people write it
 )
 
@@ -45,11 +47,12 @@ class Threshold:
 
     @classmethod
     def parse(cls, text: str) -> Threshold:
-        """Parse `[mean_|median_|worst_](ssim|mae|psnr)(>|>=|<|<=)NUMBER`; bare means mean."""
+        """Parse `[mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER`; bare means mean."""
         match = _EXPR.match(text)
         if not match:
             raise ValueError(
-                f"bad threshold {text!r}: want e.g. ssim>0.5, median_ssim>0.4, worst_mae<0.1"
+                f"bad threshold {text!r}: want e.g. leak>0.2, upper_leak>0.2, reid_top1>0.5, "
+                "ssim>0.5, worst_mae<0.1"
             )
         agg, metric, op, value = match.groups()
         agg, metric = (agg or "mean").lower(), metric.lower()
@@ -78,15 +81,16 @@ def parse_gate(exprs: Iterable[str]) -> tuple[Threshold, ...]:
 
 @dataclass(frozen=True)
 class Aggregate:
-    """Mean, median and worst (most leaking) of each metric over the scored cameras."""
+    """Mean, median, worst (most leaking) and the mean's interval, per metric, over the cameras."""
 
     cameras: int
     scored: int
     values: dict[str, dict[str, float]]  # aggregate -> metric -> value; empty when none scored
     worst_camera: dict[str, str]  # metric -> name of the camera that leaks most by it
+    most_leaking: dict | None = None  # the camera with the highest leak, with its own values
 
     def value(self, aggregate: str, metric: str) -> float | None:
-        """One aggregate value, or None when nothing was scored."""
+        """One aggregate value, or None when nothing was scored (or the metric is absent)."""
         return self.values.get(aggregate, {}).get(metric)
 
     def to_dict(self) -> dict:
@@ -96,6 +100,7 @@ class Aggregate:
             "scored": self.scored,
             **{a: {m: finite(v) for m, v in self.values.get(a, {}).items()} for a in AGGREGATES},
             "worst_camera": dict(self.worst_camera),
+            "most_leaking": self.most_leaking,
         }
 
 
@@ -104,21 +109,41 @@ def finite(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
-def aggregate(results: list[tuple[str, Scores | None]]) -> Aggregate:
-    """Aggregates over the (camera name, scores) pairs that have scores."""
-    scored = [(name, s) for name, s in results if s is not None]
+def aggregate(
+    results: list[tuple[str, dict[str, float] | None]],
+    seed: int = 0,
+    population: int | None = None,
+) -> Aggregate:
+    """Aggregates over the (camera name, metrics) pairs that were scored.
+
+    `population`: how many cameras the scored ones were drawn from, for the interval.
+    """
+    scored = [(name, m) for name, m in results if m is not None]
     values: dict[str, dict[str, float]] = {}
     worst_camera: dict[str, str] = {}
-    if scored:
-        values = {a: {} for a in AGGREGATES}
-        for metric in METRICS:
-            column = np.array([getattr(s, metric) for _, s in scored], np.float64)
-            pick = int(np.argmax(column) if LEAK_HIGH[metric] else np.argmin(column))
-            values["mean"][metric] = float(column.mean())
-            values["median"][metric] = float(np.median(column))
-            values["worst"][metric] = float(column[pick])
-            worst_camera[metric] = scored[pick][0]
-    return Aggregate(len(results), len(scored), values, worst_camera)
+    if not scored:
+        return Aggregate(len(results), 0, values, worst_camera)
+    values = {a: {} for a in AGGREGATES}
+    for metric in ALL_METRICS:
+        have = [(name, m[metric]) for name, m in scored if m.get(metric) is not None]
+        if not have:
+            continue
+        column = np.array([v for _, v in have], np.float64)
+        pick = int(np.argmax(column) if LEAK_HIGH[metric] else np.argmin(column))
+        lo, hi = bootstrap_ci(column, seed, population)
+        values["mean"][metric] = float(column.mean())
+        values["median"][metric] = float(np.median(column))
+        values["worst"][metric] = float(column[pick])
+        # The bound on the leaking side: an error metric leaks more when it is lower.
+        values["upper"][metric], values["lower"][metric] = (
+            (hi, lo) if LEAK_HIGH[metric] else (lo, hi)
+        )
+        worst_camera[metric] = have[pick][0]
+    key = "leak" if "leak" in worst_camera else "ssim"
+    name = worst_camera[key]
+    own = next(m for n, m in scored if n == name)
+    most = {"camera": name, "by": key, **{k: finite(v) for k, v in own.items()}}
+    return Aggregate(len(results), len(scored), values, worst_camera, most)
 
 
 @dataclass(frozen=True)
@@ -146,13 +171,15 @@ def judge(agg: Aggregate, thresholds: tuple[Threshold, ...]) -> Verdict:
     return Verdict("leak" if hits else "pass", hits)
 
 
-def camera_failures(scores: Scores | None, thresholds: tuple[Threshold, ...]) -> list[str]:
+def camera_failures(
+    metrics: dict[str, float] | None, thresholds: tuple[Threshold, ...]
+) -> list[str]:
     """Thresholds this camera crosses on its own values (the aggregate prefix does not apply)."""
-    if scores is None:
+    if metrics is None:
         return []
     out = []
     for t in thresholds:
-        value = getattr(scores, t.metric)
+        value = metrics.get(t.metric)
         if t.holds(value):
             out.append(f"{t.metric}{t.op}{t.value:g} ({value:.4g}; gate {t.text})")
     return out

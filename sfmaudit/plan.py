@@ -6,12 +6,17 @@ every later stage (camera scans, summaries, report) reads only the plan.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from .attack import VISIB_THRESHOLD, Attack, make_attack
 from .cascade import SessionCache, default_models_dir, load_manifest, parse_attrs
 from .gate import DEFAULT_FAIL_ON, Threshold, parse_gate
+from .leak import mean_colour
+from .reidentify import Gallery, open_gallery
 from .sfmmap import SfmMap
 from .strip import StripSpec, strip
 from .viewpoints import DEFAULT_VIRTUAL, View, plan_views
@@ -32,6 +37,9 @@ class ScanOptions:
     threads: int = 0
     attrs: str | None = None  # `--attrs z,D`: checked against each variant's attributes
     fail_on: tuple[str, ...] = ()
+    subsets: bool = True  # also attack with each subset of a variant's attributes
+    frame: str = "full"  # "full": the whole image; "centre": the paper's central square
+    reid: bool = True  # rank each reconstruction's photo among the map's photos
 
 
 @dataclass(frozen=True)
@@ -59,6 +67,28 @@ class Variant:
     spec: StripSpec | None
     sfm: SfmMap
     attack: Attack
+    subsets: tuple[Attack, ...] = ()  # attacks that ignore some of the variant's attributes
+
+    @property
+    def attacks(self) -> tuple[Attack, ...]:
+        """The variant's own attack first, then the subset attacks."""
+        return (self.attack, *self.subsets)
+
+    @property
+    def points_key(self) -> float:
+        """Which points it holds: variants of one run subsample with one seed (nested sets)."""
+        return self.spec.keep if self.spec else 1.0
+
+    @property
+    def colour(self) -> np.ndarray | None:
+        """The mean colour of its points: a no-information guess that only colour allows."""
+        return mean_colour(self.sfm.rgb) if "C" in self.attack.attrs else None
+
+    def holds(self, other: Variant) -> bool:
+        """Whether an attacker of this variant has everything `other` has (so can run it)."""
+        return self.points_key >= other.points_key and set(other.attack.attrs) <= set(
+            self.attack.attrs
+        )
 
 
 @dataclass(frozen=True)
@@ -72,14 +102,14 @@ class ScanPlan:
     gate: Gate
     size: int
     seed: int
+    population: int  # registered cameras that could be scored: what the views sample
+    gallery: Gallery | None = None  # the map's photos embedded, for re-identification
 
 
-def variant(sfm: SfmMap, spec: StripSpec | None, options: ScanOptions, cache: SessionCache):
-    """The map stripped by `spec` and the attack on what it keeps."""
-    target = strip(sfm, spec) if spec else sfm
-    attrs = parse_attrs(options.attrs, target.attributes) if options.attrs else None
+def _attack(target: SfmMap, attrs, options: ScanOptions, cache: SessionCache) -> Attack:
+    """The attack on `target` with `attrs` (None: all it has), from the options."""
     models_dir = options.models_dir or default_models_dir()
-    attack = make_attack(
+    return make_attack(
         target,
         load_manifest(models_dir),
         cache,
@@ -90,7 +120,40 @@ def variant(sfm: SfmMap, spec: StripSpec | None, options: ScanOptions, cache: Se
         size=options.size,
         models_dir=models_dir,
     )
-    return Variant(spec.label if spec else "unstripped", spec, target, attack)
+
+
+def attribute_subsets(attrs: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """Every proper subset of `attrs` that keeps depth, largest first (z+D before z)."""
+    extra = [a for a in attrs if a != "z"]
+    subsets = [
+        ("z", *combo)
+        for r in range(len(extra) - 1, -1, -1)
+        for combo in itertools.combinations(extra, r)
+    ]
+    return subsets
+
+
+def variant(sfm: SfmMap, spec: StripSpec | None, options: ScanOptions, cache: SessionCache):
+    """The map stripped by `spec`, the attack on what it keeps, and on each subset of that."""
+    target = strip(sfm, spec) if spec else sfm
+    attrs = parse_attrs(options.attrs, target.attributes) if options.attrs else None
+    attack = _attack(target, attrs, options, cache)
+    subsets: tuple[Attack, ...] = ()
+    if options.subsets and attack.cascade is not None:
+        found = [_attack(target, sub, options, cache) for sub in attribute_subsets(attack.attrs)]
+        # A subset without a model would only repeat the interpolation floor.
+        subsets = tuple(a for a in found if a.cascade is not None)
+    return Variant(spec.label if spec else "unstripped", spec, target, attack, subsets)
+
+
+def _population(sfm: SfmMap) -> int:
+    """Registered, posed, attackable images with a photo: the cameras a scan can score."""
+    return sum(
+        im.cam_from_world is not None
+        and not getattr(im, "problem", None)
+        and sfm.photo_path(im) is not None
+        for im in sfm.images.values()
+    )
 
 
 def build_plan(
@@ -107,6 +170,21 @@ def build_plan(
     cache = cache or SessionCache(options.threads)
     variants = tuple(variant(sfm, spec, options, cache) for spec in specs)
     views, notes = plan_views(
-        sfm, options.max_cameras, options.virtual, options.seed, options.size
+        sfm, options.max_cameras, options.virtual, options.seed, options.size, options.frame
     )
-    return ScanPlan(sfm, variants, tuple(views), tuple(notes), gate, options.size, options.seed)
+    population = _population(sfm)
+    gallery = None
+    if options.reid and population:
+        gallery, note = open_gallery(sfm, options.models_dir, options.threads)
+        notes.append(note)
+    return ScanPlan(
+        sfm,
+        variants,
+        tuple(views),
+        tuple(notes),
+        gate,
+        options.size,
+        options.seed,
+        population,
+        gallery,
+    )

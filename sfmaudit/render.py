@@ -6,7 +6,9 @@ Channel order is fixed for every network: depth (camera z), 128 SIFT, 3 RGB; SIF
 
 from __future__ import annotations
 
+import functools
 import math
+import weakref
 from dataclasses import dataclass, replace
 
 import cv2
@@ -17,6 +19,10 @@ from .sfmmap import SfmMap
 
 _MIN_DEPTH = 1e-6
 _FOLD_TOL = 1e-3  # relative slack on the frame's largest normalised radius
+_CHUNK = 256  # points per culling chunk: frustum-edge chunks waste little, 1 M points make 4 k
+_MIN_INDEXED = 16_384  # below this many points, projecting them all beats culling
+_BORDER_SAMPLES = 257  # per window side, where the window's rays are traced back
+_ROUND_TRIP_PX = 0.01  # a traced-back border ray must reproject this close to its pixel
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,13 @@ class Crop:
     def center(cls, width: int, height: int, size: int) -> Crop:
         """Scale so the short side is `size`, then take the central size×size window."""
         return cls.window(width, height, size, size, None, None)
+
+    @classmethod
+    def full(cls, width: int, height: int, size: int) -> Crop:
+        """Scale so the short side is `size` and keep the whole frame (nothing cut at the sides)."""
+        scale = size / min(width, height)
+        rw, rh = math.ceil(width * scale - 1e-9), math.ceil(height * scale - 1e-9)
+        return cls(width, height, rw, rh, 0, 0, rw, rh)
 
     @classmethod
     def window(
@@ -169,15 +182,220 @@ def project(
 
 def zbuffer(x: np.ndarray, y: np.ndarray, z: np.ndarray, width: int) -> np.ndarray:
     """Positions in (x, y, z) of the nearest point at each occupied pixel."""
+    return _nearest(y * width + x, z, np.arange(len(z)))
+
+
+def _nearest(pixel: np.ndarray, z: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """Positions of the nearest point per pixel, in pixel order; equal keys go to the lowest rank.
+
+    The key and its tie rule are those of one stable sort over ascending rank (the renderer
+    before culling): the output stays bit-identical whatever order the points arrive in.
+    """
     if len(z) == 0:
         return np.zeros(0, np.int64)
     # One sort on pixel + depth/range: float64 leaves ~34 bits of depth resolution per pixel.
-    pixel = y * width + x
-    order = np.argsort(pixel + z / (z.max() * (1 + 1e-9) + 1e-30), kind="stable")
+    key = pixel + z / (z.max() * (1 + 1e-9) + 1e-30)
+    order = np.argsort(key)
+    ordered = key[order]
+    tie = ordered[1:] == ordered[:-1]
+    if tie.any():  # rare (duplicate points): sort just the tied runs by rank
+        run = np.zeros(len(order), bool)
+        run[1:] |= tie
+        run[:-1] |= tie
+        at = np.flatnonzero(run)
+        order[at] = order[at][np.lexsort((rank[order[at]], ordered[at]))]
     pixel = pixel[order]
     first = np.ones(len(order), bool)
     first[1:] = pixel[1:] != pixel[:-1]
     return order[first]
+
+
+# ---------------------------------------------------------------- culling
+
+
+@dataclass(frozen=True)
+class _Chunks:
+    """A map's points regrouped into spatially compact runs with bounding boxes, for culling."""
+
+    order: np.ndarray  # (N,) int64 point indices, chunk after chunk, non-finite points last
+    xyz: np.ndarray  # (N, 3) float64, the points in that order
+    bounds: np.ndarray  # (C + 1,) where chunk c starts in `order`; bounds[-1]: finite points
+    centre: np.ndarray  # (C, 3) bounding-box centres
+    half: np.ndarray  # (C, 3) bounding-box half extents
+
+
+_CHUNKS: dict[int, tuple[weakref.ref, _Chunks]] = {}
+
+
+def _spread(v: np.ndarray) -> np.ndarray:
+    """The low 21 bits of each uint64, two zero bits inserted after each (Morton interleave)."""
+    v = v & np.uint64(0x1FFFFF)
+    for shift, mask in (
+        (32, 0x1F00000000FFFF),
+        (16, 0x1F0000FF0000FF),
+        (8, 0x100F00F00F00F00F),
+        (4, 0x10C30C30C30C30C3),
+        (2, 0x1249249249249249),
+    ):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def _build_chunks(xyz: np.ndarray) -> _Chunks:
+    """Runs of _CHUNK points along a Morton curve, so each run is a compact box."""
+    finite = np.isfinite(xyz).all(axis=1)
+    kept = np.flatnonzero(finite)
+    points = xyz[kept]
+    lo = points.min(axis=0)
+    span = np.maximum(points.max(axis=0) - lo, 1e-300)
+    cells = ((points - lo) * ((2**21 - 1) / span)).astype(np.uint64)
+    code = _spread(cells[:, 0]) | (_spread(cells[:, 1]) << np.uint64(1))
+    code |= _spread(cells[:, 2]) << np.uint64(2)
+    # Non-finite points can never be kept, but stay listed so nothing depends on that.
+    order = np.concatenate([kept[np.argsort(code)], np.flatnonzero(~finite)])
+    ordered = xyz[order]
+    bounds = np.append(np.arange(0, len(kept), _CHUNK), len(kept))
+    lo_c = np.minimum.reduceat(ordered[: len(kept)], bounds[:-1], axis=0)
+    hi_c = np.maximum.reduceat(ordered[: len(kept)], bounds[:-1], axis=0)
+    return _Chunks(order, ordered, bounds, (lo_c + hi_c) / 2, (hi_c - lo_c) / 2)
+
+
+def _chunks_of(xyz: np.ndarray) -> _Chunks | None:
+    """The culling index of `xyz`, built once per array (maps are frozen); None when too small."""
+    if len(xyz) < _MIN_INDEXED:
+        return None
+    key = id(xyz)
+    hit = _CHUNKS.get(key)
+    if hit is not None and hit[0]() is xyz:
+        return hit[1]
+    chunks = _build_chunks(xyz)
+    _CHUNKS[key] = (weakref.ref(xyz), chunks)
+    weakref.finalize(xyz, _CHUNKS.pop, key, None)
+    return chunks
+
+
+def _radially_monotone(camera: pycolmap.Camera, limit: float, rays: int = 32) -> bool:
+    """Whether image points move away from the centre along every ray out to `limit`.
+
+    For radial models this is exactly injectivity on the disk; for tangential terms it is a
+    check with the margin below: the window bounds rest on it.
+    """
+    angle = np.linspace(0, 2 * np.pi, rays, endpoint=False)
+    radius = np.linspace(0, limit, 257)[1:]
+    plane = radius[None, :, None] * np.stack([np.cos(angle), np.sin(angle)], 1)[:, None, :]
+    uv = camera.img_from_cam(
+        np.concatenate([plane.reshape(-1, 2), np.ones((plane.size // 2, 1))], 1)
+    )
+    centre = camera.img_from_cam(np.array([[0.0, 0.0, 1.0]]))[0]
+    dist = np.linalg.norm(uv - centre, axis=1).reshape(rays, -1)
+    return bool(
+        np.isfinite(dist).all() and (np.diff(dist, axis=1) > 0).all() and (dist[:, 0] > 0).all()
+    )
+
+
+@functools.lru_cache(maxsize=4096)
+def _normal_bounds(
+    model: int, width: int, height: int, params: tuple[float, ...], window: tuple[float, ...]
+) -> tuple[float, float, float, float] | None:
+    """(x_lo, x_hi, y_lo, y_hi) on the normalised plane holding every point project() keeps
+    inside the image `window` (u_lo, u_hi, v_lo, v_hi); None when no such box is safe to give."""
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId(model), 1.0, width, height
+    )
+    camera.params = params
+    folds = not camera.is_undistorted()
+    limit = math.inf
+    if folds:
+        # project() drops any point past this radius, so the box around the disk is exact.
+        limit = _max_normal_radius(camera) * (1 + _FOLD_TOL) * (1 + 1e-9)
+        if not math.isfinite(limit) or not _radially_monotone(camera, limit):
+            return None if not math.isfinite(limit) else (-limit, limit, -limit, limit)
+    disk = (-limit, limit, -limit, limit)
+    u_lo, u_hi, v_lo, v_hi = window
+    t = np.linspace(0, 1, _BORDER_SAMPLES)
+    u, v = u_lo + t * (u_hi - u_lo), v_lo + t * (v_hi - v_lo)
+    border = np.concatenate(
+        [
+            np.column_stack([u, np.full_like(u, v_lo)]),
+            np.column_stack([np.full_like(v, u_hi), v]),
+            np.column_stack([u[::-1], np.full_like(u, v_hi)]),
+            np.column_stack([np.full_like(v, u_lo), v[::-1]]),
+        ]
+    )
+    plane = camera.cam_from_img(border)
+    back = camera.img_from_cam(np.column_stack([plane, np.ones(len(plane))]))
+    if not (np.isfinite(plane).all() and np.abs(back - border).max() <= _ROUND_TRIP_PX):
+        return None if not folds else disk  # the border leaves the model's image circle
+    # With the mapping one-to-one, the window's rays lie inside its traced-back border; pad by
+    # the largest gap between border samples, which the curve between them cannot leave by more.
+    pad = np.linalg.norm(np.diff(plane, axis=0), axis=1).max() + 1e-6 * (1 + np.abs(plane).max())
+    lo, hi = plane.min(axis=0) - pad, plane.max(axis=0) + pad
+    return (max(lo[0], disk[0]), min(hi[0], disk[1]), max(lo[1], disk[2]), min(hi[1], disk[3]))
+
+
+def _frustum(camera: pycolmap.Camera, cam_from_world: np.ndarray, crop: Crop) -> np.ndarray | None:
+    """World planes (P, 4), n·X + d >= 0 for every point the camera keeps in `crop`; None: all."""
+    if camera.is_spherical():
+        return None
+    sx, sy = camera.width / crop.resized_w, camera.height / crop.resized_h
+    # One image pixel of slack each side absorbs the rounding in Crop.pixels.
+    window = (
+        max(crop.x0 * sx - 1, 0.0),
+        min((crop.x0 + crop.out_w) * sx + 1, float(camera.width)),
+        max(crop.y0 * sy - 1, 0.0),
+        min((crop.y0 + crop.out_h) * sy + 1, float(camera.height)),
+    )
+    params = tuple(float(p) for p in camera.params)
+    key = (int(camera.model.value), int(camera.width), int(camera.height), params, window)
+    bounds = _normal_bounds(*key)
+    normals = [[0.0, 0.0, 1.0]]  # in front (spherical cameras returned above)
+    if bounds is not None:
+        x_lo, x_hi, y_lo, y_hi = bounds
+        normals += [[1, 0, -x_lo], [-1, 0, x_hi], [0, 1, -y_lo], [0, -1, y_hi]]
+    n_cam = np.array(normals, np.float64)
+    rotation, translation = cam_from_world[:, :3], cam_from_world[:, 3]
+    return np.column_stack([n_cam @ rotation, n_cam @ translation])
+
+
+def _candidates(chunks: _Chunks, planes: np.ndarray) -> np.ndarray | None:
+    """Positions in `chunks` of the points in chunks not certainly outside; None: all of them."""
+    normals, offsets = planes[:, :3], planes[:, 3]
+    dist = chunks.centre @ normals.T + offsets
+    reach = chunks.half @ np.abs(normals).T
+    # Slack for the rounding of this test itself, far below any point's distance to a plane.
+    slack = 1e-9 * (np.abs(chunks.centre) @ np.abs(normals).T + np.abs(offsets) + reach)
+    visible = (dist + reach + slack >= 0).all(axis=1)
+    if visible.all():
+        return None
+    ids = np.flatnonzero(visible)
+    starts, lengths = chunks.bounds[ids], np.diff(chunks.bounds)[ids]
+    firsts = np.cumsum(lengths) - lengths
+    positions = np.arange(int(lengths.sum())) + np.repeat(starts - firsts, lengths)
+    return np.concatenate([positions, np.arange(chunks.bounds[-1], len(chunks.order))])
+
+
+def _project_visible(
+    sfm: SfmMap,
+    camera: pycolmap.Camera,
+    cam_from_world: np.ndarray,
+    crop: Crop,
+    point_mask: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """project() of the points that can land in `crop`: only chunks in its frustum are tried."""
+    chunks = _chunks_of(sfm.xyz)
+    planes = None if chunks is None else _frustum(camera, cam_from_world, crop)
+    positions = None if planes is None else _candidates(chunks, planes)
+    if positions is None:
+        xyz, ids = sfm.xyz, None
+    else:
+        xyz = np.take(chunks.xyz, positions, axis=0)
+        ids = np.take(chunks.order, positions)
+    if point_mask is not None:
+        keep = point_mask if ids is None else point_mask[ids]
+        xyz = xyz[keep]
+        ids = np.flatnonzero(keep) if ids is None else ids[keep]
+    index, uv, z = project(xyz, camera, cam_from_world)
+    return (index if ids is None else ids[index]), uv, z
 
 
 def render(
@@ -188,35 +406,41 @@ def render(
     point_mask: np.ndarray | None = None,
 ) -> FeatureMap:
     """Feature map of `sfm` seen by `camera` at `cam_from_world`, within `crop`."""
-    xyz = sfm.xyz if point_mask is None else sfm.xyz[point_mask]
-    index, uv, z = project(xyz, camera, cam_from_world)
-    if point_mask is not None:
-        index = np.flatnonzero(point_mask)[index]
+    index, uv, z = _project_visible(sfm, camera, cam_from_world, crop, point_mask)
     x, y, inside = crop.pixels(uv)
-    index, x, y, z = index[inside], x[inside], y[inside], z[inside]
-    near = zbuffer(x, y, z, crop.out_w)
-    index, x, y, z = index[near], x[near], y[near], z[near]
+    index, z = index[inside], z[inside]
+    pixel = y[inside] * crop.out_w + x[inside]
+    near = _nearest(pixel, z, index)
+    index, z, pixel = index[near], z[near], pixel[near]
     shape = (crop.out_h, crop.out_w)
-    depth = np.zeros(shape, np.float32)
-    depth[y, x] = z
-    point_index = np.full(shape, -1, np.int64)
-    point_index[y, x] = index
+    depth = np.zeros(crop.out_h * crop.out_w, np.float32)
+    depth[pixel] = z
+    point_index = np.full(crop.out_h * crop.out_w, -1, np.int64)
+    point_index[pixel] = index
     return FeatureMap(
-        depth=depth,
-        point_index=point_index,
-        sift=_scatter(sfm.descriptors, index, x, y, shape),
-        rgb=_scatter(sfm.rgb, index, x, y, shape),
+        depth=depth.reshape(shape),
+        point_index=point_index.reshape(shape),
+        sift=_scatter(sfm.descriptors, index, pixel, shape),
+        rgb=_scatter(sfm.rgb, index, pixel, shape),
         crop=crop,
     )
 
 
-def _scatter(values: np.ndarray | None, index, x, y, shape) -> np.ndarray | None:
-    """Per-point rows of `values` laid onto the pixels (x, y); zero elsewhere."""
+def _scatter(
+    values: np.ndarray | None, index: np.ndarray, pixel: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray | None:
+    """Per-point rows of `values` laid onto the flat pixels `pixel`; zero elsewhere."""
     if values is None:
         return None
-    out = np.zeros((*shape, values.shape[1]), values.dtype)
-    out[y, x] = values[index]
-    return out
+    rows = np.take(values, index, axis=0)  # take: twice as fast as fancy indexing on rows
+    out = np.zeros((shape[0] * shape[1], values.shape[1]), values.dtype)
+    _records(out)[pixel] = _records(rows)
+    return out.reshape(*shape, values.shape[1])
+
+
+def _records(rows: np.ndarray) -> np.ndarray:
+    """A contiguous (n, w) array as n opaque records: scattering whole rows at once is faster."""
+    return rows.view(np.dtype((np.void, rows.shape[1] * rows.itemsize))).ravel()
 
 
 def render_image(sfm: SfmMap, image_id: int, size: int) -> FeatureMap:

@@ -12,6 +12,7 @@ import json
 import math
 import platform
 import re
+import shlex
 import shutil
 import tempfile
 import xml.etree.ElementTree as ET
@@ -23,14 +24,16 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
 from . import __version__, data_dir
 from .errors import InputError
-from .gate import METRICS, Threshold, aggregate, finite, judge
+from .gate import METRICS, Aggregate, Threshold, aggregate, finite, judge
+from .leak import CI_LEVEL, better_reid, raise_to
 from .plan import ScanPlan, Variant
 from .scan import CameraResult
 from .sfmmap import map_facts
+from .strip import StripSpec
 from .viewpoints import View
 
-SCHEMA_SCAN = "sfmaudit.scan/1"
-SCHEMA_COMPARE = "sfmaudit.compare/1"
+SCHEMA_SCAN = "sfmaudit.scan/2"
+SCHEMA_COMPARE = "sfmaudit.compare/2"
 TEMPLATES = data_dir("templates")
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 _PACKAGES = ("numpy", "pycolmap", "onnxruntime", "scikit-image", "scipy", "jinja2", "click", "rich")
@@ -159,9 +162,11 @@ def variant_record(
     results: list[CameraResult],
     thumbs: list[dict[str, str]],
     thresholds: tuple[Threshold, ...],
+    seed: int = 0,
+    population: int | None = None,
 ) -> dict:
     """Everything about one attacked variant: attack, aggregates, verdict, cameras."""
-    agg = aggregate([(r.view.name, r.scores) for r in results])
+    agg = aggregate([(r.view.name, r.metrics()) for r in results], seed, population)
     verdict = judge(agg, thresholds)
     cameras = []
     for result, paths in zip(results, thumbs, strict=True):
@@ -173,6 +178,7 @@ def variant_record(
         if spec is None
         else {"color": spec.color, "sift": spec.sift, "keep": spec.keep, "seed": spec.seed},
         **variant.attack.describe(),
+        "subset_attacks": [a.name for a in variant.subsets],
         "verdict": verdict.status,
         "triggered": list(verdict.triggered),
         "gate_results": [
@@ -184,7 +190,39 @@ def variant_record(
             for t in thresholds
         ],
         "aggregate": agg.to_dict(),
+        "leak": leak_block(agg, results),
         "cameras": cameras,
+    }
+
+
+def leak_block(agg: Aggregate, results: list[CameraResult]) -> dict:
+    """The variant's leak: mean leak scores with their interval, re-identification rates."""
+    ranked = [r.reid for r in results if r.scores is not None and r.reid is not None]
+    reid = None
+    if ranked:
+        reid = {
+            "cameras": len(ranked),
+            "top1": float(np.mean([r["hit_top1"] for r in ranked])),
+            "top5": float(np.mean([r["hit_top5"] for r in ranked])),
+            "chance_top1": float(np.mean([r["chance_top1"] for r in ranked])),
+            "chance_top5": float(np.mean([r["chance_top5"] for r in ranked])),
+            "gallery": ranked[0]["gallery"],
+        }
+    return {
+        "definition": "leak = (ssim - ssim_ref) / (1 - ssim_ref), best over allowed attacks",
+        "ci_level": CI_LEVEL,
+        **{
+            name: None
+            if agg.value("mean", metric) is None
+            else {
+                "mean": finite(agg.value("mean", metric)),
+                "ci": [finite(agg.value("lower", metric)), finite(agg.value("upper", metric))],
+                "median": finite(agg.value("median", metric)),
+                "worst": finite(agg.value("worst", metric)),
+            }
+            for name, metric in (("ssim", "leak"), ("mae", "leak_mae"))
+        },
+        "reid": reid,
     }
 
 
@@ -206,38 +244,78 @@ def _mean(record: dict, metric: str) -> float | None:
     return record["aggregate"]["mean"].get(metric)
 
 
-def rank_variants(records: list[dict]) -> None:
-    """Add deltas to the baseline (records[0]) and rank the others by mean SSIM removed."""
+RECALL_AT = 1  # which utility threshold the trade-off reads: the middle one, hloc's (0.5 m, 5°)
+
+
+def kept_recall(record: dict) -> float | None:
+    """The variant's recall at the middle threshold, None without a utility measure."""
+    util = record.get("utility")
+    return None if not util else util["recall"][RECALL_AT]["recall"]
+
+
+def rank_variants(records: list[dict], require_recall: float | None = None) -> None:
+    """Add deltas to the baseline (records[0]) and rank the others by mean leak removed.
+
+    With `require_recall`, a variant that localises fewer queries than that is not ranked.
+    """
     base = records[0]
     for rec in records:
         rec["delta"] = {}
-        for metric in METRICS:
+        for metric in (*METRICS, "leak", "leak_mae"):
             a, b = _mean(rec, metric), _mean(base, metric)
             rec["delta"][metric] = None if a is None or b is None else a - b
-        removed = rec["delta"]["ssim"]
+        removed = rec["delta"]["leak"]
         rec["leakage_removed"] = None if removed is None else -removed
         rec["rank"] = None
+        rec["excluded"] = None
+    for rec in records[1:]:
+        recall = kept_recall(rec)
+        rec["excluded"] = (
+            f"recall {recall:.0%} < {require_recall:.0%}"
+            if require_recall is not None and (recall is None or recall < require_recall)
+            else None
+        )
     ranked = sorted(
-        (r for r in records[1:] if r["leakage_removed"] is not None),
+        (r for r in records[1:] if r["leakage_removed"] is not None and not r["excluded"]),
         key=lambda r: -r["leakage_removed"],
     )
     for i, rec in enumerate(ranked, 1):
         rec["rank"] = i
 
 
-def compare_summary(head: dict, gate: dict, records: list[dict]) -> dict:
+def compare_summary(
+    head: dict, gate: dict, records: list[dict], require_recall: float | None = None
+) -> dict:
     """summary.json of `compare`: variants side by side, baseline first."""
-    rank_variants(records)
+    rank_variants(records, require_recall)
     ranking = sorted((r for r in records if r["rank"]), key=lambda r: r["rank"])
     return {
         "schema": SCHEMA_COMPARE,
         **head,
         "gate": gate,
         "baseline": records[0]["label"],
+        "require_recall": require_recall,
         "ranking": [r["label"] for r in ranking],
         "variants": records,
         "versions": versions(),
     }
+
+
+def dominate(variants: tuple[Variant, ...], results: list[list[CameraResult]]) -> None:
+    """Raise each variant's camera leak to that of every variant it holds (it can run them).
+
+    Removing an attribute can then never raise the leak: `compare` ranks what stripping buys.
+    """
+    for i, holder in enumerate(variants):
+        for j, held in enumerate(variants):
+            if i == j or not holder.holds(held):
+                continue
+            for mine, theirs in zip(results[i], results[j], strict=True):
+                if mine.leak is None or theirs.leak is None:
+                    continue
+                mine.leak = raise_to(mine.leak, theirs.leak, held.label)
+                if mine.reid is not None and theirs.reid is not None:
+                    mine.reid = better_reid(mine.reid, theirs.reid)
 
 
 def summarise(
@@ -246,17 +324,52 @@ def summarise(
     results: list[list[CameraResult]],
     thumbs: list[list[dict[str, str]]],
     compare: bool,
+    utilities: list[dict] | None = None,
+    require_recall: float | None = None,
 ) -> dict:
-    """summary.json of a finished plan: `compare`'s when asked, else `scan`'s."""
+    """summary.json of a finished plan: `compare`'s when asked, else `scan`'s.
+
+    `utilities`: per variant, what it still localises (`utility.Utility.to_dict()` plus the
+    release's file sizes), shown beside the leak; `require_recall` ranks only the variants
+    that keep at least that recall.
+    """
     head = header(command, plan.size, plan.seed, map_facts(plan.sfm), list(plan.notes))
     thresholds = plan.gate.thresholds
+    dominate(plan.variants, results)
     records = [
-        variant_record(v, r, t, thresholds)
+        variant_record(v, r, t, thresholds, plan.seed, plan.population)
         for v, r, t in zip(plan.variants, results, thumbs, strict=True)
     ]
+    origin = plan.sfm.source.origin if plan.sfm.source else "MAP"
+    for rec, util in zip(records, utilities or [None] * len(records), strict=True):
+        rec["utility"] = util
     if compare:
-        return compare_summary(head, plan.gate.to_dict(), records)
-    return scan_summary(head, plan.gate.to_dict(), records[0])
+        summary = compare_summary(head, plan.gate.to_dict(), records, require_recall)
+        best = next((v for v in plan.variants if summary["ranking"][:1] == [v.label]), None)
+        summary["next_step"] = strip_command(origin, best.spec) if best and best.spec else None
+        return summary
+    summary = scan_summary(head, plan.gate.to_dict(), records[0])
+    summary["next_step"] = compare_command(origin, plan.variants[0].attack.attrs)
+    return summary
+
+
+def strip_command(origin: str, spec: StripSpec) -> str:
+    """The `sfmaudit strip` line that writes the variant `spec` (OUT left to the user)."""
+    items = ["color"] * spec.color + ["sift"] * spec.sift
+    args = ["sfmaudit", "strip", origin, "stripped-map"]
+    args += ["--strip", ",".join(items)] if items else []
+    args += ["--keep", f"{spec.keep:g}"] if spec.keep < 1 else []
+    args += ["--seed", str(spec.seed)] if spec.keep < 1 else []
+    return shlex.join(args)
+
+
+def compare_command(origin: str, attrs: tuple[str, ...]) -> str:
+    """The `sfmaudit compare` line with the what-ifs that apply to a map with `attrs`."""
+    items = ["color"] * ("C" in attrs) + ["sift"] * ("D" in attrs)
+    args = ["sfmaudit", "compare", origin]
+    for what in [*items, ",".join(items)] if len(items) > 1 else items:
+        args += ["--strip", what]
+    return shlex.join([*args, "--keep", "0.5", "--keep", "0.2"])
 
 
 def write_report(folder: ReportFolder, summary: dict, thresholds: tuple[Threshold, ...]) -> None:
@@ -264,6 +377,7 @@ def write_report(folder: ReportFolder, summary: dict, thresholds: tuple[Threshol
     records = summary.get("variants") or [summary]
     if "variants" in summary:
         template, plot = "compare.html.j2", compare_plot(records, thresholds)
+        plot = {**plot, "tradeoff": tradeoff_plot(records)}
     else:
         template, plot = "scan.html.j2", scan_plot(summary, thresholds)
     folder.write("summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
@@ -367,15 +481,16 @@ def _signed(value: float | None, digits: int = 3) -> str:
     return "–" if value is None else f"{value:+.{digits}f}"
 
 
-def ssim_plot(
+def camera_plot(
     labels: list[str],
     series: list[tuple[str, list[float | None]]],
     thresholds: tuple[Threshold, ...],
-    width: int = 760,
-    height: int = 260,
+    metric: str = "leak",
+    width: int = 860,
+    height: int = 300,
 ) -> dict:
-    """Geometry of the inline SVG plot of SSIM per camera, one line per variant."""
-    left, right, top, bottom = 44, 16, 14, 34
+    """Geometry of the inline SVG plot of `metric` per camera (by name), one line per variant."""
+    left, right, top, bottom = 44, 120, 14, 84
     inner_w, inner_h = width - left - right, height - top - bottom
     n = max(len(labels), 1)
 
@@ -396,7 +511,7 @@ def ssim_plot(
                 continue
             x, y = round(x_at(i), 1), round(y_at(v), 1)
             run.append(f"{x},{y}")
-            dots.append({"x": x, "y": y, "title": f"{labels[i]} — {label}: SSIM {v:.3f}"})
+            dots.append({"x": x, "y": y, "title": f"{labels[i]} — {label}: {metric} {v:.3f}"})
         runs += [run] * bool(run)
         # The baseline is drawn wide underneath, so a variant that matches it does not hide it.
         lines.append(
@@ -410,12 +525,16 @@ def ssim_plot(
             }
         )
     ticks = [{"y": round(y_at(v), 1), "label": f"{v:.2f}"} for v in (0, 0.25, 0.5, 0.75, 1)]
-    step = max(1, math.ceil(n / 24))
-    xlabels = [{"x": round(x_at(i), 1), "label": str(i)} for i in range(0, len(labels), step)]
+    step = max(1, math.ceil(n / 40))
+    xlabels = [
+        {"x": round(x_at(i), 1), "label": _short(labels[i], 14)}
+        for i in range(0, len(labels), step)
+    ]
+    # Threshold labels sit in the right margin, never on a data point.
     gates = [
         {"y": round(y_at(t.value), 1), "label": t.text}
         for t in thresholds
-        if t.metric == "ssim" and 0 <= t.value <= 1
+        if t.metric == metric and 0 <= t.value <= 1
     ]
     return {
         "width": width,
@@ -424,12 +543,57 @@ def ssim_plot(
         "right": width - right,
         "top": top,
         "bottom": height - bottom,
+        "metric": metric,
         "lines": lines,
         "ticks": ticks,
         "xlabels": xlabels,
         "gates": gates,
         "empty": not any(line["dots"] for line in lines),
     }
+
+
+def tradeoff_plot(records: list[dict], width: int = 520, height: int = 320) -> dict | None:
+    """Geometry of the leak-against-recall scatter, one point per variant (None: no utility)."""
+    points = [(r, kept_recall(r), (r["aggregate"]["mean"] or {}).get("leak")) for r in records]
+    points = [(r, x, y) for r, x, y in points if x is not None and y is not None]
+    if not points:
+        return None
+    left, right, top, bottom = 52, 20, 14, 44
+    inner_w, inner_h = width - left - right, height - top - bottom
+    top_leak = max(0.05, max(y for _, _, y in points) * 1.15)
+    dots = []
+    for k, (r, x, y) in enumerate(points):
+        dots.append(
+            {
+                "x": round(left + inner_w * x, 1),
+                "y": round(top + inner_h * (1 - y / top_leak), 1),
+                "label": r["label"],
+                "colour": PALETTE[k % len(PALETTE)],
+                "title": f"{r['label']}: recall {x:.0%}, mean leak {y:.3f}",
+            }
+        )
+    ticks_y = [
+        {"y": round(top + inner_h * (1 - v / top_leak), 1), "label": f"{v:.2f}"}
+        for v in np.linspace(0, top_leak, 5)
+    ]
+    ticks_x = [{"x": round(left + inner_w * v, 1), "label": f"{v:.0%}"} for v in (0, 0.5, 1)]
+    return {
+        "width": width,
+        "height": height,
+        "left": left,
+        "right": width - right,
+        "top": top,
+        "bottom": height - bottom,
+        "dots": dots,
+        "ticks_y": ticks_y,
+        "ticks_x": ticks_x,
+        "threshold": records[0]["utility"]["recall"][RECALL_AT]["label"],
+    }
+
+
+def _short(text: str, limit: int) -> str:
+    """`text` cut in the middle to `limit` characters."""
+    return text if len(text) <= limit else text[: limit // 2 - 1] + "…" + text[-(limit // 2) :]
 
 
 def environment() -> Environment:
@@ -453,24 +617,33 @@ def render_html(template: str, summary: dict, plot: dict) -> str:
         records = summary["variants"]
         ranked = sorted((r for r in records[1:] if r["rank"]), key=lambda r: r["rank"])
         rows = [records[0], *ranked, *(r for r in records[1:] if not r["rank"])]
-    return environment().get_template(template).render(s=summary, plot=plot, rows=rows)
+    cameras = sorted(
+        range(len((summary.get("variants") or [summary])[0]["cameras"])),
+        key=lambda i: -(_leak((summary.get("variants") or [summary])[0]["cameras"][i]) or -1),
+    )
+    return (
+        environment().get_template(template).render(s=summary, plot=plot, rows=rows, order=cameras)
+    )
+
+
+def _leak(camera: dict) -> float | None:
+    """A camera record's leak score, None when unscored."""
+    return (camera.get("leak") or {}).get("ssim")
 
 
 def scan_plot(record: dict, thresholds: tuple[Threshold, ...]) -> dict:
-    """SSIM-per-camera plot of one variant."""
+    """Leak-per-camera plot of one variant."""
     labels = [c["name"] for c in record["cameras"]]
-    values = [c["scores"]["ssim"] if c["scores"] else None for c in record["cameras"]]
-    return ssim_plot(labels, [(record["label"], values)], thresholds)
+    return camera_plot(
+        labels, [(record["label"], [_leak(c) for c in record["cameras"]])], thresholds
+    )
 
 
 def compare_plot(records: list[dict], thresholds: tuple[Threshold, ...]) -> dict:
-    """SSIM-per-camera plot, one line per variant."""
+    """Leak-per-camera plot, one line per variant."""
     labels = [c["name"] for c in records[0]["cameras"]]
-    series = [
-        (r["label"], [c["scores"]["ssim"] if c["scores"] else None for c in r["cameras"]])
-        for r in records
-    ]
-    return ssim_plot(labels, series, thresholds)
+    series = [(r["label"], [_leak(c) for c in r["cameras"]]) for r in records]
+    return camera_plot(labels, series, thresholds)
 
 
 def views_for_report(views: list[View]) -> dict:

@@ -16,9 +16,19 @@ from .attack import Attack
 from .errors import InputError
 from .gate import Threshold, camera_failures, finite
 from .interpolate import interpolate_colours
+from .leak import (
+    GREY,
+    Candidate,
+    Leak,
+    Reference,
+    best_leak,
+    reference_candidates,
+    reference_of,
+)
 from .plan import ScanPlan
+from .reidentify import identify
 from .render import FeatureMap, render
-from .scores import Scores, load_photo, score
+from .scores import Scores, Target, load_photo, score
 from .sfmmap import SfmMap
 from .viewpoints import View
 from .visibility import visib_sparse
@@ -35,14 +45,34 @@ class CameraResult:
     view: View
     points: int  # points in the window after the z-buffer
     kept: int  # of those, left after the visibility step
-    scores: Scores | None
+    scores: Scores | None  # of the reported reconstruction (the best attack by SSIM)
     note: str | None  # why unscored
     timings: dict[str, float]
-    thumbs: dict[str, np.ndarray] = field(default_factory=dict)  # RGB u8, THUMB px
+    thumbs: dict[str, np.ndarray] = field(default_factory=dict)  # RGB u8, THUMB px long side
     attack_used: str = "interpolation"  # which attack produced the reported reconstruction
+    candidates: list[Candidate] = field(default_factory=list)  # every scored guess
+    reference: Reference | None = None
+    leak: Leak | None = None
+    reid: dict | None = None  # rank of the true photo among the map's photos
+    image: np.ndarray | None = None  # the reported reconstruction, until it is re-identified
+
+    def metrics(self) -> dict[str, float] | None:
+        """The values the gate reads at this camera (None when unscored)."""
+        if self.scores is None:
+            return None
+        out = self.scores.to_dict()
+        if self.leak is not None:
+            out |= {"leak": self.leak.ssim, "leak_mae": self.leak.mae}
+        if self.reid is not None:
+            out |= {
+                "reid_top1": float(self.reid["hit_top1"]),
+                "reid_top5": float(self.reid["hit_top5"]),
+            }
+        return out
 
     def to_dict(self, thresholds: tuple[Threshold, ...]) -> dict:
         """JSON-ready record (thumbnail paths are added by the report)."""
+        leak = None if self.leak is None else {**self.leak.to_dict(), **(self.reid or {})}
         return {
             **self.view.describe(),
             "scored": self.scores is not None,
@@ -50,12 +80,25 @@ class CameraResult:
             "note": self.note,
             "points": self.points,
             "visible_points": self.kept,
-            "scores": None
-            if self.scores is None
-            else {k: finite(v) for k, v in self.scores.to_dict().items()},
-            "gate_failures": camera_failures(self.scores, thresholds),
+            "scores": _scores_dict(self.scores),
+            "reference": None if self.reference is None else _finite(self.reference.to_dict()),
+            "leak": None if leak is None else _finite(leak),
+            "candidates": [
+                {"name": c.name, "kind": c.kind, **_scores_dict(c.scores)} for c in self.candidates
+            ],
+            "gate_failures": camera_failures(self.metrics(), thresholds),
             "timing_s": {k: round(v, 6) for k, v in self.timings.items()},
         }
+
+
+def _scores_dict(scores: Scores | None) -> dict | None:
+    """Scores as JSON (an infinite PSNR becomes null)."""
+    return None if scores is None else {k: finite(v) for k, v in scores.to_dict().items()}
+
+
+def _finite(record: dict) -> dict:
+    """A flat dict with non-finite floats as null."""
+    return {k: finite(v) if isinstance(v, float) else v for k, v in record.items()}
 
 
 def load_view_photo(view: View, size: int) -> tuple[np.ndarray | None, str | None, float]:
@@ -70,60 +113,127 @@ def load_view_photo(view: View, size: int) -> tuple[np.ndarray | None, str | Non
     return photo, None, time.perf_counter() - start
 
 
+def _to_size(image: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """The same window at the report's scale (the nets work at their training density)."""
+    if image.shape[:2] == shape[:2]:
+        return image
+    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+
+
+def _attack_image(
+    attack: Attack, rendered: FeatureMap, shape: tuple[int, ...], timings: dict[str, float]
+) -> np.ndarray:
+    """One attack's reconstruction from the rendered points, at the report's size."""
+    fm = attack.restrict(rendered)
+    return _to_size(attack.reconstruct(fm, attack.keep(fm, timings), timings), shape)
+
+
+Memo = dict[tuple, tuple[np.ndarray, Scores]]  # (points, attack) -> image, scores at one view
+
+
 def scan_view(
     sfm: SfmMap,
     view: View,
-    attack: Attack,
+    attack: Attack | tuple[Attack, ...],
     size: int,
     photo: np.ndarray | None,
     note: str | None,
     thumb: int = THUMB,
     progress: Callable[[str], None] | None = None,
     floor: bool = True,
+    colour: np.ndarray | None = None,
+    memo: Memo | None = None,
+    points_key: object = 1.0,
 ) -> CameraResult:
     """Render, attack and score one viewpoint.
 
-    With `floor`, a cascade result is also checked against the interpolation attack on the
-    same points, and the one that recovers more of the photo (higher SSIM) is reported: an
-    attacker has both, so an undertrained model must never make the audit report less.
+    `attack` is the variant's attack, optionally followed by attacks on subsets of its
+    attributes (an attacker may ignore any). With `floor`, a cascade is also checked against
+    the interpolation attack on the same points. The attack that recovers most of the photo
+    (highest SSIM) is reported; every guess, and the no-information references (flat grey,
+    flat `colour`), go into the camera's leak score. `memo` shares reconstructions between
+    variants that hold the same points (`points_key`) and attack them the same way.
     """
+    if view.kind == "unusable":  # a camera that cannot project is never rendered
+        return CameraResult(view, 0, 0, None, view.note, {})
+    attacks = attack if isinstance(attack, tuple) else (attack,)
+    main = attacks[0]
     step = progress or (lambda stage: None)
     timings: dict[str, float] = {}
+    memo = {} if memo is None else memo
     start = time.perf_counter()
-    attack_size = attack.render_size(size)
-    fm = attack.restrict(render(sfm, view.camera, view.cam_from_world, view.crop(attack_size)))
+    rendered = render(sfm, view.camera, view.cam_from_world, view.crop(main.render_size(size)))
+    fm = main.restrict(rendered)
     timings["render_s"] = time.perf_counter() - start
     step("render")
-    keep = attack.keep(fm, timings)
-    image = attack.reconstruct(fm, keep, timings)
-    if attack_size != size:  # same window at another scale: score at the report's size
-        image = cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+    keep = main.keep(fm, timings)
+    report = view.crop(size)
+    shape = (report.out_h, report.out_w, 3)
+    key = (points_key, main.key)
+    cached = memo.get(key)
+    image = cached[0] if cached else _to_size(main.reconstruct(fm, keep, timings), shape)
     step("inference")
-    scores = None
-    used = attack.kind
+    result = CameraResult(view, int(fm.valid.sum()), int(keep.sum()), None, note, timings)
+    result.attack_used = main.kind
     if photo is not None:
         start = time.perf_counter()
-        scores = score(image, photo)
-        if floor and attack.cascade is not None and fm.rgb is not None:
-            # Exactly the fallback attack (VisibSparse, interpolation at the report's size).
-            full = (
-                fm
-                if attack_size == size
-                else attack.restrict(render(sfm, view.camera, view.cam_from_world, view.crop(size)))
-            )
-            plain = interpolate_colours(full, visib_sparse(full))
-            plain_scores = score(plain, photo)
-            if plain_scores.ssim > scores.ssim:
-                image, scores, used = plain, plain_scores, "interpolation"
+        target = Target.of(photo)
+        images = {main.name: image}
+        if key not in memo:
+            memo[key] = (image, score(image, target))
+        candidates = [Candidate(main.name, "attack", memo[key][1])]
+        if floor and main.cascade is not None and fm.rgb is not None:
+            # The fallback attack, at the nets' density: an attacker has both.
+            plain = _to_size(interpolate_colours(fm, visib_sparse(fm)), shape)
+            images["interpolation"] = plain
+            candidates.append(Candidate("interpolation", "attack", score(plain, target)))
         timings["score_s"] = time.perf_counter() - start
-    thumbs = {"points": points_thumb(fm, keep, thumb), "recon": image_thumb(image, thumb)}
-    if photo is not None:
-        thumbs["photo"] = image_thumb(photo, thumb)
-        thumbs["error"] = error_thumb(image, photo, thumb)
+        start = time.perf_counter()
+        for sub in attacks[1:]:
+            sub_key = (points_key, sub.key)
+            if sub_key not in memo:
+                sub_image = _attack_image(sub, rendered, shape, {})
+                memo[sub_key] = (sub_image, score(sub_image, target))
+            images[sub.name] = memo[sub_key][0]
+            candidates.append(Candidate(sub.name, "attack", memo[sub_key][1]))
+        if len(attacks) > 1:
+            timings["subsets_s"] = time.perf_counter() - start
+        candidates += reference_candidates(target, colour)
+        best = max((c for c in candidates if c.kind == "attack"), key=lambda c: c.scores.ssim)
+        image = images[best.name]
+        result.scores, result.attack_used = best.scores, _kind(best.name)
+        result.candidates = candidates
+        result.reference = reference_of(candidates)
+        result.leak = best_leak(candidates, result.reference)
+    result.thumbs = _thumbs(fm, keep, image, photo, result.reference, colour, thumb)
+    result.image = image
     step("scoring")
-    return CameraResult(
-        view, int(fm.valid.sum()), int(keep.sum()), scores, note, timings, thumbs, used
-    )
+    return result
+
+
+def _kind(name: str) -> str:
+    """'cascade' or 'interpolation' from a candidate's name (e.g. 'cascade zD')."""
+    return name.split()[0]
+
+
+def _thumbs(
+    fm: FeatureMap,
+    keep: np.ndarray,
+    image: np.ndarray,
+    photo: np.ndarray | None,
+    reference: Reference | None,
+    colour: np.ndarray | None,
+    size: int,
+) -> dict[str, np.ndarray]:
+    """Thumbnails of the points, the reconstruction, and with a photo, it, the error, the guess."""
+    thumbs = {"points": points_thumb(fm, keep, size), "recon": image_thumb(image, size)}
+    if photo is not None:
+        thumbs["photo"] = image_thumb(photo, size)
+        thumbs["error"] = error_thumb(image, photo, size)
+    if reference is not None:
+        flat = colour if reference.best == "mean colour" and colour is not None else GREY
+        thumbs["reference"] = image_thumb(np.full(photo.shape, flat, np.float32), size)
+    return thumbs
 
 
 # ---------------------------------------------------------------- thumbnails
@@ -182,10 +292,27 @@ def iter_scan(
     """(variant index, result) for every view and variant; each photo is read once per view."""
     for view in plan.views:
         photo, note, photo_s = load_view_photo(view, plan.size)
+        memo: Memo = {}  # variants holding the same points share their reconstructions
         for i, variant in enumerate(plan.variants):
             result = scan_view(
-                variant.sfm, view, variant.attack, plan.size, photo, note, thumb, progress
+                variant.sfm,
+                view,
+                variant.attacks,
+                plan.size,
+                photo,
+                note,
+                thumb,
+                progress,
+                colour=variant.colour,
+                memo=memo,
+                points_key=variant.points_key,
             )
             if photo_s:
                 result.timings["photo_s"] = photo_s
+            if plan.gallery is not None and result.scores is not None and view.image_id is not None:
+                start = time.perf_counter()
+                embedding = plan.gallery.net.embed([result.image])[0]
+                result.reid = identify(plan.gallery, plan.sfm, view.image_id, embedding)
+                result.timings["reid_s"] = time.perf_counter() - start
+            result.image = None  # 200 cameras of full-size images need not stay in memory
             yield i, result

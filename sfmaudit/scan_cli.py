@@ -27,11 +27,12 @@ from rich.text import Text
 from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
 from .gate import DEFAULT_FAIL_ON
 from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
-from .report import ReportFolder, summarise, write_report, write_thumbs
+from .report import ReportFolder, kept_recall, summarise, write_report, write_thumbs
 from .scan import CameraResult, iter_scan
 from .sfmmap import SfmMap, load_map
 from .source import MapSource, open_source
-from .strip import StripSpec
+from .strip import StripSpec, release_size
+from .utility import variant_utilities
 from .viewpoints import DEFAULT_VIRTUAL
 
 EXIT_UNSCORED = 2  # nothing could be measured: the gate cannot pass what it did not see
@@ -120,6 +121,29 @@ def _options(*, attrs: bool) -> Callable:
             ),
             click.option("--no-refine", is_flag=True, help="Stop after CoarseNet."),
             click.option(
+                "--subsets/--no-subsets",
+                default=True,
+                show_default=True,
+                help="Also attack with every subset of the attributes (z+D, z+C, z for a "
+                "z+D+C map): an attacker may ignore any, and on some maps depth alone "
+                "recovers more. --no-subsets is faster and may under-report.",
+            ),
+            click.option(
+                "--reid/--no-reid",
+                default=True,
+                show_default=True,
+                help="Rank each reconstruction's photo among the map's photos with an "
+                "ImageNet-pretrained embedding (models/manifest.json's reid entry).",
+            ),
+            click.option(
+                "--frame",
+                type=click.Choice(("full", "centre")),
+                default="full",
+                show_default=True,
+                help="Attack and score the whole image, or its central square (the paper's "
+                "layout, which misses leaks at the sides).",
+            ),
+            click.option(
                 "--threads",
                 type=click.IntRange(min=0),
                 default=0,
@@ -132,7 +156,7 @@ def _options(*, attrs: bool) -> Callable:
                 default=512,
                 show_default=True,
                 callback=_check_size,
-                help="Feature-map side in pixels, a multiple of 64.",
+                help="Short side of the scored image in pixels, a multiple of 64.",
             ),
             click.option(
                 "--max-cameras",
@@ -271,67 +295,126 @@ def _metric(value: float | None, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
+def _ci(block: dict | None) -> str:
+    """'0.21 [0.15, 0.27]' for a leak block, a dash when absent."""
+    if not block:
+        return "–"
+    lo, hi = block["ci"]
+    return f"{_metric(block['mean'])} [{_metric(lo, 2)}, {_metric(hi, 2)}]"
+
+
+def _reid_line(leak: dict) -> str | None:
+    """'re-identified: top-1 40% (chance 4%), top-5 ...' or None without re-identification."""
+    reid = leak.get("reid")
+    if not reid:
+        return None
+    return (
+        f"re-identified among {reid['gallery']} photos: top-1 {reid['top1']:.0%} "
+        f"(chance {reid['chance_top1']:.0%}), top-5 {reid['top5']:.0%} "
+        f"(chance {reid['chance_top5']:.0%})"
+    )
+
+
 def _print_scan(ui: Ui, summary: dict) -> None:
-    """Aggregates and the five most leaking cameras."""
+    """Leak and scores, and the five most leaking cameras."""
     if not ui.tables:
         return
     agg = summary["aggregate"]
     table = Table(title=Text(f"sfmaudit scan — {_safe(summary['map']['source'])}"))
     table.add_column("")
-    for name in ("SSIM", "MAE", "PSNR"):
+    for name in ("leak", "SSIM", "MAE", "PSNR"):
         table.add_column(name, justify="right")
-    for which in ("mean", "median", "worst"):
+    for which in ("mean", "median"):
         row = agg[which]
         table.add_row(
-            which, _metric(row.get("ssim")), _metric(row.get("mae")), _metric(row.get("psnr"), 2)
+            which,
+            _metric(row.get("leak")),
+            _metric(row.get("ssim")),
+            _metric(row.get("mae")),
+            _metric(row.get("psnr"), 2),
+        )
+    most = agg.get("most_leaking")
+    if most:
+        table.add_row(
+            Text(f"most leaking: {_safe(most['camera'])}"),
+            _metric(most.get("leak")),
+            _metric(most.get("ssim")),
+            _metric(most.get("mae")),
+            _metric(most.get("psnr"), 2),
         )
     ui.human.print(table)
+    leak = summary["leak"]
+    ui.human.print(Text(f"mean leak {_ci(leak['ssim'])} ({leak['ci_level']:.0%} interval)"))
+    if reid := _reid_line(leak):
+        ui.human.print(Text(reid))
     attack = summary["attack"]
     line = f"attack {attack}, variant {summary['variant']}, visibility {summary['visibility']}"
     ui.human.print(Text(f"{line}; {agg['scored']} of {agg['cameras']} viewpoints scored"))
     scored = [c for c in summary["cameras"] if c["scores"]]
-    floor = sum(c["attack_used"] == "interpolation" for c in scored)
-    if attack == "cascade" and floor:
-        ui.human.print(
-            Text(f"interpolation beat the cascade at {floor} of {len(scored)}: reported instead")
-        )
     if scored:
         top = Table(title="most leaking cameras")
-        for col in ("#", "camera", "SSIM", "MAE", "PSNR", "gate"):
-            top.add_column(col, justify="right" if col in ("#", "SSIM", "MAE", "PSNR") else "left")
-        ranked = sorted(scored, key=lambda c: -c["scores"]["ssim"])[:5]
-        for rank, cam in enumerate(ranked, 1):
-            s = cam["scores"]
+        for col in (
+            "rank",
+            "camera",
+            "leak",
+            "SSIM",
+            "reference SSIM",
+            "best attack",
+            "re-id rank",
+            "gate",
+        ):
+            top.add_column(
+                col, justify="left" if col in ("camera", "best attack", "gate") else "right"
+            )
+        ranked = sorted(scored, key=lambda c: -(c["leak"] or {}).get("ssim", c["scores"]["ssim"]))
+        for rank, cam in enumerate(ranked[:5], 1):
+            leak_c = cam["leak"] or {}
             top.add_row(
                 str(rank),
                 Text(_safe(cam["name"])),
-                _metric(s["ssim"]),
-                _metric(s["mae"]),
-                _metric(s["psnr"], 2),
+                _metric(leak_c.get("ssim")),
+                _metric(cam["scores"]["ssim"]),
+                _metric((cam["reference"] or {}).get("ssim")),
+                Text(_safe((leak_c.get("attack") or {}).get("ssim", cam["attack_used"]))),
+                str(leak_c.get("rank", "–")),
                 Text(
                     "leaks" if cam["gate_failures"] else "ok",
                     style="red" if cam["gate_failures"] else "green",
                 ),
             )
         ui.human.print(top)
+    if summary.get("next_step"):
+        ui.human.print(Text(f"next: {summary['next_step']}"))
+
+
+def _recall_cell(record: dict) -> str:
+    """Recall at the middle threshold, or why there is none."""
+    util = record.get("utility")
+    if not util:
+        return "–"
+    if util["reason"]:
+        return "0% (no SIFT)" if not util["descriptors"] else "0%"
+    return f"{kept_recall(record):.0%}"
 
 
 def _print_compare(ui: Ui, summary: dict) -> None:
-    """Variants side by side with deltas, ranked."""
+    """Variants side by side with deltas, ranked by leak removed."""
     if not ui.tables:
         return
     table = Table(title=Text(f"sfmaudit compare — {_safe(summary['map']['source'])}"))
-    for col in (
+    cols = (
         "rank",
         "variant",
         "attack",
+        "mean leak [CI]",
+        "Δ leak",
         "mean SSIM",
         "Δ SSIM",
-        "worst SSIM",
-        "mean MAE",
-        "Δ MAE",
+        "re-id top-1",
+        "recall",
         "verdict",
-    ):
+    )
+    for col in cols:
         table.add_column(
             col, justify="left" if col in ("variant", "attack", "verdict") else "right"
         )
@@ -343,18 +426,22 @@ def _print_compare(ui: Ui, summary: dict) -> None:
     ]
     for i, r in enumerate(order):
         agg, delta = r["aggregate"], r["delta"]
+        reid = r["leak"].get("reid")
         table.add_row(
             "base" if i == 0 else str(r["rank"] or "–"),
             Text(_safe(r["label"])),
             f"{r['attack']} {r['variant']}",
+            _ci(r["leak"]["ssim"]),
+            "" if i == 0 else _signed(delta.get("leak")),
             _metric(agg["mean"].get("ssim")),
             "" if i == 0 else _signed(delta["ssim"]),
-            _metric(agg["worst"].get("ssim")),
-            _metric(agg["mean"].get("mae")),
-            "" if i == 0 else _signed(delta["mae"]),
+            "–" if not reid else f"{reid['top1']:.0%}",
+            _recall_cell(r),
             Text(r["verdict"], style={"leak": "red", "pass": "green"}.get(r["verdict"], "yellow")),
         )
     ui.human.print(table)
+    if summary.get("next_step"):
+        ui.human.print(Text(f"next: {summary['next_step']}"))
 
 
 def _signed(value: float | None) -> str:
@@ -387,6 +474,9 @@ def _scan_options(opts: dict) -> ScanOptions:
         threads=opts["threads"],
         attrs=opts.get("attrs"),
         fail_on=tuple(opts["fail_on"]),
+        subsets=opts["subsets"],
+        frame=opts["frame"],
+        reid=opts["reid"],
     )
 
 
@@ -421,6 +511,24 @@ def _run(
     return results, thumbs
 
 
+def _utilities(ui: Ui, plan: ScanPlan, opts: dict) -> list[dict] | None:
+    """What each variant still localises, with the size of what it would ship (compare)."""
+    if not opts.get("utility"):
+        return None
+    scored = [v.image_id for v in plan.views if v.photo is not None and v.image_id is not None]
+    with ui.loading("localising held-out photos against each variant"):
+        found = variant_utilities(
+            plan.sfm,
+            plan.variants,
+            scored,
+            scale=opts["scale"],
+            queries=opts["queries"],
+            seed=plan.seed,
+        )
+        sizes = [release_size(plan.sfm, v.spec) for v in plan.variants]
+    return [{**u.to_dict(), "release": size} for u, size in zip(found, sizes, strict=True)]
+
+
 def _execute(
     ctx: click.Context, map_spec: str, opts: dict, specs: list[StripSpec | None], compare: bool
 ) -> tuple[Ui, dict]:
@@ -442,7 +550,16 @@ def _execute(
         for text in plan.notes:
             ui.note(text)
         results, thumbs = _run(ui, folder, plan)
-        summary = summarise(plan, _command_line(ctx), results, thumbs, compare=compare)
+        utilities = _utilities(ui, plan, opts) if compare else None
+        summary = summarise(
+            plan,
+            _command_line(ctx),
+            results,
+            thumbs,
+            compare=compare,
+            utilities=utilities,
+            require_recall=opts.get("require_recall"),
+        )
         write_report(folder, summary, plan.gate.thresholds)
         folder.commit()
     return ui, summary
@@ -578,7 +695,36 @@ def _variant_specs(items: tuple[str, ...], keeps: tuple[float, ...], seed: int) 
     type=float,
     multiple=True,
     metavar="FRACTION",
-    help="One what-if variant per use: a seeded subsample keeping this fraction.",
+    help="One what-if variant per use: a seeded subsample keeping this fraction (repeat "
+    "for a sweep: --keep 0.5 --keep 0.2 --keep 0.1).",
+)
+@click.option(
+    "--utility/--no-utility",
+    default=True,
+    show_default=True,
+    help="Localise held-out photos against each variant (SIFT, 2D-3D matching, absolute "
+    "pose) and show what it still does beside the leak it removes.",
+)
+@click.option(
+    "--queries",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Localise a seeded sample of N registered photos [default: the scored cameras].",
+)
+@click.option(
+    "--scale",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    metavar="METRES_PER_UNIT",
+    help="Metres per map unit: recall at hloc's (0.25 m, 2°), (0.5 m, 5°), (5 m, 10°) "
+    "[default: 1 %, 2.5 %, 10 % of the scene extent].",
+)
+@click.option(
+    "--require-recall",
+    type=click.FloatRange(0, 1),
+    default=None,
+    metavar="R",
+    help="Rank only variants that keep recall >= R at the middle threshold; name the best.",
 )
 @click.pass_context
 def compare(ctx: click.Context, map_spec: str, **opts) -> None:
@@ -594,6 +740,8 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
     against (the report is still written).
     """
     specs = _variant_specs(opts["strip_items"], opts["keeps"], opts["seed"])
+    if opts["require_recall"] is not None and not opts["utility"]:
+        raise click.UsageError("--require-recall needs the utility measure (drop --no-utility)")
     ui, summary = _execute(ctx, map_spec, opts, [None, *specs], compare=True)
     records = summary["variants"]
     _print_compare(ui, summary)
@@ -604,7 +752,9 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
         best = summary["ranking"][0] if summary["ranking"] else None
         status, code = base["verdict"], 0
         detail = f"baseline {base['verdict']}"
+        if not best and summary.get("require_recall") is not None:
+            detail += f"; no variant keeps recall >= {summary['require_recall']:.0%}"
         if best:
             top = next(r for r in records if r["label"] == best)
-            detail += f"; most leakage removed by {best} (mean SSIM {top['delta']['ssim']:+.3f})"
+            detail += f"; most leak removed by {best} (mean leak {top['delta']['leak']:+.3f})"
     _finish(ctx, ui, summary, opts["as_json"], opts["out"], status, detail, code)

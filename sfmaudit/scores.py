@@ -1,4 +1,4 @@
-"""Reconstruction quality against the source photo, on exactly the crop the feature map covers."""
+"""Reconstruction quality against the source photo, on exactly the window the feature map covers."""
 
 from __future__ import annotations
 
@@ -28,19 +28,78 @@ class Scores:
         return asdict(self)
 
 
-def score(pred: np.ndarray, target: np.ndarray) -> Scores:
-    """Scores of an (H, W, 3) reconstruction in [0, 1] against the target in [0, 1]."""
-    # Deferred: scikit-image pulls in scipy.stats, a second of `sfmaudit --help`.
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+# scikit-image's structural_similarity defaults (Wang et al.'s constants, a 7x7 uniform
+# window, sample covariance), so every figure stays comparable with the paper's and the
+# earlier reports; computed here with box filters so a photo's statistics are shared by
+# every guess scored against it, and a flat guess costs no filtering at all.
+_WIN = 7
+_PAD = (_WIN - 1) // 2
+_COV_NORM = _WIN * _WIN / (_WIN * _WIN - 1)
+_C1, _C2 = 0.01**2, 0.03**2
 
+
+def _box(image: np.ndarray) -> np.ndarray:
+    """Mean over each pixel's 7x7 window (reflected at the border, which SSIM crops away)."""
+    return cv2.boxFilter(image, -1, (_WIN, _WIN), normalize=True, borderType=cv2.BORDER_REFLECT)
+
+
+@dataclass(frozen=True)
+class Target:
+    """A photo in [0, 1] with its local means and variances, computed once for all guesses."""
+
+    image: np.ndarray  # (H, W, 3) float64
+    mean: np.ndarray  # (H, W, 3) local means
+    var: np.ndarray  # (H, W, 3) local sample variances
+
+    @classmethod
+    def of(cls, photo: np.ndarray) -> Target:
+        """Prepare `photo` ((H, W, 3) in [0, 1]) for scoring."""
+        image = photo.astype(np.float64)
+        mean = _box(image)
+        return cls(image, mean, _COV_NORM * (_box(image * image) - mean * mean))
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Shape of the photo."""
+        return self.image.shape
+
+
+def _crop_mean(ssim_map: np.ndarray) -> float:
+    """Mean of an SSIM map without the window's radius at the border (as scikit-image)."""
+    return float(ssim_map[_PAD:-_PAD, _PAD:-_PAD].mean(dtype=np.float64))
+
+
+def _finish(mae: float, mse: float, ssim: float) -> Scores:
+    """Scores from the error sums; an exact match gets PSNR_CAP."""
+    psnr = PSNR_CAP if mse <= 0 else min(PSNR_CAP, float(10 * np.log10(1 / mse)))
+    return Scores(mae=mae, ssim=ssim, psnr=psnr if mae > 0 else PSNR_CAP)
+
+
+def score(pred: np.ndarray, target: np.ndarray | Target) -> Scores:
+    """Scores of an (H, W, 3) reconstruction in [0, 1] against the target in [0, 1]."""
+    target = target if isinstance(target, Target) else Target.of(target)
     if pred.shape != target.shape:
         raise ValueError(f"shape mismatch: {pred.shape} vs {target.shape}")
-    pred = np.clip(pred.astype(np.float64), 0, 1)
-    target = target.astype(np.float64)
-    mae = float(np.abs(pred - target).mean())
-    ssim = float(structural_similarity(pred, target, channel_axis=2, data_range=1.0))
-    psnr = float(peak_signal_noise_ratio(target, pred, data_range=1.0)) if mae > 0 else PSNR_CAP
-    return Scores(mae=mae, ssim=ssim, psnr=psnr)
+    x = np.clip(pred.astype(np.float64), 0, 1)
+    y = target.image
+    diff = x - y
+    ux = _box(x)
+    vx = _COV_NORM * (_box(x * x) - ux * ux)
+    vxy = _COV_NORM * (_box(x * y) - ux * target.mean)
+    uy = target.mean
+    ssim_map = ((2 * ux * uy + _C1) * (2 * vxy + _C2)) / (
+        (ux * ux + uy * uy + _C1) * (vx + target.var + _C2)
+    )
+    return _finish(float(np.abs(diff).mean()), float((diff * diff).mean()), _crop_mean(ssim_map))
+
+
+def score_flat(colour: np.ndarray, target: Target) -> Scores:
+    """Scores of a flat image of one RGB colour in [0, 1]: no variance, so no filtering."""
+    c = np.clip(np.asarray(colour, np.float64), 0, 1).reshape(1, 1, 3)
+    uy = target.mean
+    ssim_map = ((2 * c * uy + _C1) * _C2) / ((c * c + uy * uy + _C1) * (target.var + _C2))
+    diff = target.image - c
+    return _finish(float(np.abs(diff).mean()), float((diff * diff).mean()), _crop_mean(ssim_map))
 
 
 def read_bgr(path: Path) -> np.ndarray:

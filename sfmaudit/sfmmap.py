@@ -11,21 +11,33 @@ import numpy as np
 import pycolmap
 
 from . import database as db
-from .colmap_io import PointArrays, read_points3D, read_reconstruction
-from .errors import InputError
+from .colmap_io import ColmapModel, PointArrays, check_tracks, read_model, read_points3D
+from .errors import InputError, shorten
 
 if TYPE_CHECKING:
     from .source import MapSource
 
 
+MAX_NAME_BYTES = 255  # longer names are no file name on common file systems
+MAX_SIDE = 1 << 20  # pixels: a wider or taller camera is corrupt, not a panorama
+
+
 @dataclass(frozen=True)
 class MapImage:
-    """A registered image: its pose and name; `cam_from_world` is None once poses are stripped."""
+    """A registered image: its pose and name; `cam_from_world` is None once poses are stripped.
+
+    `problem` says why the image cannot be attacked (its camera cannot project, its pose or name
+    is unusable); such an image stays in the map, but has no photo and must not be scanned.
+    `points2D_xy` / `points2D_point3D_ids` are its keypoints (views into the model's arrays).
+    """
 
     image_id: int
     name: str
     camera_id: int
     cam_from_world: np.ndarray | None  # (3, 4) float64
+    problem: str | None = None
+    points2D_xy: np.ndarray | None = None  # (K, 2) float32, pixels
+    points2D_point3D_ids: np.ndarray | None = None  # (K,) int64, -1: no 3D point
 
 
 @dataclass(frozen=True)
@@ -43,6 +55,7 @@ class SfmMap:
     images: dict[int, MapImage]
     source: MapSource | None = None
     notes: tuple[str, ...] = field(default=())
+    mean_reprojection_error: float | None = None  # pixels, over the points as loaded
 
     @property
     def num_points(self) -> int:
@@ -60,8 +73,8 @@ class SfmMap:
         return ("z",) + ("D",) * (self.descriptors is not None) + ("C",) * (self.rgb is not None)
 
     def photo_path(self, image: MapImage) -> Path | None:
-        """The source photo of `image`, if the map came with one."""
-        if self.source is None or self.source.images_dir is None:
+        """The source photo of `image`, if the map came with one and the image is usable."""
+        if image.problem is not None or self.source is None or self.source.images_dir is None:
             return None
         root = Path(self.source.images_dir).resolve()
         path = (root / image.name).resolve()
@@ -81,74 +94,147 @@ def choose_track_elements(offsets: np.ndarray, seed: int) -> np.ndarray:
     return offsets[:-1] + np.minimum((u * lengths).astype(np.int64), np.maximum(lengths - 1, 0))
 
 
-def _images(rec: pycolmap.Reconstruction) -> dict[int, MapImage]:
-    """Registered images of `rec` with their world-to-camera poses."""
+def camera_problem(camera: pycolmap.Camera) -> str | None:
+    """Why `camera` cannot project a point into an image (None: it can)."""
+    width, height = int(camera.width), int(camera.height)
+    if width == 0 or height == 0 or max(width, height) > MAX_SIDE:
+        return f"camera {camera.camera_id} is {width}x{height} pixels"
+    params = np.asarray(camera.params, np.float64)
+    if not np.isfinite(params).all():
+        return f"camera {camera.camera_id} has non-finite parameters"
+    focal = params[list(camera.focal_length_idxs())]
+    if (focal <= 0).any():
+        return f"camera {camera.camera_id} has focal length {focal.min():g}"
+    return None
+
+
+def _name(raw: bytes) -> tuple[str, str | None]:
+    """An image name as text (undecodable bytes replaced), and why it is unusable, if it is."""
+    try:
+        name = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("utf-8", errors="replace"), "name is not valid UTF-8"
+    parts = name.replace("\\", "/").split("/")
+    if not name:
+        problem = "empty name"
+    elif len(raw) > MAX_NAME_BYTES:
+        problem = f"name of {len(raw)} bytes"
+    elif not name.isprintable():
+        problem = "name holds control characters"
+    elif name.startswith(("/", "\\")) or ".." in parts or name[1:3] in (":/", ":\\"):
+        problem = "name leaves the photo folder"
+    else:
+        problem = None
+    return name, problem
+
+
+def cam_from_world(quaternions: np.ndarray, translations: np.ndarray) -> np.ndarray:
+    """(M, 3, 4) world-to-camera matrices from COLMAP's (w, x, y, z) quaternions, normalised."""
+    norm = np.linalg.norm(quaternions, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w, x, y, z = (quaternions / norm).T
+    rot = np.stack(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    ).transpose(2, 0, 1)
+    return np.concatenate([rot, translations[:, :, None]], axis=2)
+
+
+def _images(model: ColmapModel) -> dict[int, MapImage]:
+    """The model's images with their poses, keypoints and, where unusable, the reason."""
+    arrays = model.images
+    poses = cam_from_world(arrays.quaternions, arrays.translations)
+    posed = np.isfinite(poses).all(axis=(1, 2))  # a zero quaternion normalises to NaN
+    camera_problems = {i: camera_problem(c) for i, c in model.cameras.items()}
+    offsets, camera_ids = arrays.points2D_offsets, arrays.camera_ids.tolist()
+    seen: dict[str, int] = {}
     out = {}
-    for image_id, image in rec.images.items():
-        if image.has_pose:
-            pose = np.asarray(image.cam_from_world().matrix(), np.float64)
-            out[image_id] = MapImage(image_id, image.name, image.camera_id, pose)
+    for k, image_id in enumerate(arrays.image_ids.tolist()):
+        camera_id = camera_ids[k]
+        name, problem = _name(arrays.names[k])
+        problem = problem or camera_problems[camera_id]
+        problem = problem or (None if posed[k] else "pose is not finite")
+        if problem is None and name in seen:
+            problem = f"same name as image {seen[name]}"
+        seen.setdefault(name, image_id)
+        out[image_id] = MapImage(
+            image_id,
+            name,
+            camera_id,
+            poses[k] if posed[k] else None,
+            problem,
+            arrays.points2D_xy[offsets[k] : offsets[k + 1]],
+            arrays.points2D_point3D_ids[offsets[k] : offsets[k + 1]],
+        )
     return out
 
 
 def _descriptors(
-    path: Path, points: PointArrays, rec: pycolmap.Reconstruction, seed: int
+    path: Path, points: PointArrays, names: dict[int, str], seed: int
 ) -> tuple[np.ndarray | None, str | None]:
     """One SIFT descriptor per point from the database, or None with a note saying why."""
     by_name = db.read_images(path)
-    names = {i: img.name for i, img in rec.images.items()}
     for name in names.values():
         if name not in by_name:
             raise InputError(path, f"image '{name}' of the model is not in the database")
     to_db = {i: by_name[n].image_id for i, n in names.items()}
-    descs = db.read_descriptors(path, set(to_db.values()))
-    if not descs:
+    counts = db.read_descriptor_counts(path, set(to_db.values()))  # checks every blob's size
+    if not counts:
         return None, f"database {path.name} holds no SIFT descriptors"
     chosen = choose_track_elements(points.track_offsets, seed)
-    out = np.zeros((len(chosen), 128), np.uint8)
-    has_track = np.diff(points.track_offsets) > 0
-    image_ids = points.track_image_ids[chosen[has_track]]
-    kp_idxs = points.track_point2D_idxs[chosen[has_track]]
-    rows = np.flatnonzero(has_track)
-    for image_id in np.unique(image_ids):
-        if int(image_id) not in to_db:
+    rows = np.flatnonzero(np.diff(points.track_offsets) > 0)
+    image_ids = points.track_image_ids[chosen[rows]]
+    kp_idxs = points.track_point2D_idxs[chosen[rows]]
+    # Points grouped by the image their chosen element is in: each image's blob is read once.
+    order = np.argsort(image_ids, kind="stable")
+    ids, starts = np.unique(image_ids[order], return_index=True)
+    split = np.split(order, starts[1:]) if len(ids) else []
+    groups = dict(zip(ids.tolist(), split, strict=True))
+    for image_id, group in groups.items():
+        if image_id not in to_db:
             raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
-        table = descs.get(to_db[int(image_id)])
-        sel = image_ids == image_id
-        if table is None:
-            raise InputError(path, f"no descriptors for image '{names[int(image_id)]}'")
-        if kp_idxs[sel].max() >= len(table):
+        count = counts.get(to_db[image_id])
+        if count is None:
+            raise InputError(path, f"no descriptors for image '{names[image_id]}'")
+        top = int(kp_idxs[group].max())
+        if top >= count:
             raise InputError(
                 path,
-                f"image '{names[int(image_id)]}' has {len(table)} descriptors, the model "
-                f"references keypoint {int(kp_idxs[sel].max())}",
+                f"image '{names[image_id]}' has {count} descriptors, the model "
+                f"references keypoint {top}",
             )
-        out[rows[sel]] = table[kp_idxs[sel]]
+    out = np.zeros((len(chosen), 128), np.uint8)
+    by_db = {to_db[i]: group for i, group in groups.items()}
+    for db_id, table in db.iter_descriptors(path, sorted(by_db)):
+        group = by_db[db_id]
+        out[rows[group]] = table[kp_idxs[group]]
     return out, None
 
 
 def load_map(source: MapSource, seed: int = 0) -> SfmMap:
-    """Read the model and (read-only) its database into an SfmMap."""
-    points = read_points3D(source.model_dir, source.model_format)  # names a broken points3D
-    rec = read_reconstruction(source.model_dir, source.model_format)
+    """Read the model (each file once) and, read-only, its database into an SfmMap."""
+    model = read_model(source.model_dir, source.model_format)
+    points = read_points3D(source.model_dir, source.model_format)
     if points.point3D_ids.size == 0:
-        raise InputError(
-            source.model_dir / f"points3D.{source.model_format}", "empty model: no points"
-        )
-    images = _images(rec)
-    if not images:
-        raise InputError(source.model_dir / f"images.{source.model_format}", "no registered images")
+        raise InputError(model.path("points3D"), "empty model: no points")
+    if len(model.images) == 0:
+        raise InputError(model.path("images"), "no registered images")
+    check_tracks(model.path("points3D"), points, model.images)
+    images = _images(model)
     notes = []
     descriptors = None
     if source.database is None:
         notes.append("no database.db: the map has no descriptors")
     else:
-        descriptors, note = _descriptors(source.database, points, rec, seed)
+        names = {i: im.name for i, im in images.items()}
+        descriptors, note = _descriptors(source.database, points, names, seed)
         notes += [note] if note else []
     rgb = points.rgb if _has_colour(points.rgb) else None
     if rgb is None:
         notes.append("all points share one colour: the map carries no colour")
-    cameras = {cid: cam for cid, cam in rec.cameras.items()}
     return SfmMap(
         point3D_ids=points.point3D_ids,
         xyz=points.xyz,
@@ -157,11 +243,24 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
         track_image_ids=points.track_image_ids,
         track_point2D_idxs=points.track_point2D_idxs,
         descriptors=descriptors,
-        cameras=cameras,
+        cameras=model.cameras,
         images=images,
         source=source,
         notes=tuple(notes),
+        mean_reprojection_error=float(np.mean(points.error)),
     )
+
+
+def _unusable_note(sfm: SfmMap) -> list[str]:
+    """One note on the images that cannot be attacked, naming the first."""
+    bad = [im for _, im in sorted(sfm.images.items()) if im.problem is not None]
+    if not bad:
+        return []
+    first = bad[0]
+    return [
+        f"{len(bad)} of {len(sfm.images)} images cannot be attacked (first: image "
+        f"{first.image_id} '{shorten(first.name, 40)}': {first.problem})"
+    ]
 
 
 def map_facts(sfm: SfmMap) -> dict:
@@ -169,10 +268,13 @@ def map_facts(sfm: SfmMap) -> dict:
     lengths = sfm.track_lengths
     models = Counter(f"{c.model.name} {c.width}x{c.height}" for c in sfm.cameras.values())
     photos = sum(sfm.photo_path(im) is not None for im in sfm.images.values())
+    error = sfm.mean_reprojection_error
     return {
         "source": sfm.source.origin if sfm.source else None,
+        "model_format": sfm.source.model_format if sfm.source else None,
         "points3D": sfm.num_points,
         "registered_images": len(sfm.images),
+        "unusable_images": sum(im.problem is not None for im in sfm.images.values()),
         "cameras": len(sfm.cameras),
         "camera_models": dict(models),
         "attributes": {
@@ -187,5 +289,7 @@ def map_facts(sfm: SfmMap) -> dict:
             "max": int(lengths.max()) if len(lengths) else 0,
         },
         "observations": int(lengths.sum()),
-        "notes": list(sfm.notes),
+        "mean_observations_per_image": float(lengths.sum() / max(len(sfm.images), 1)),
+        "mean_reprojection_error": None if error is None or not np.isfinite(error) else error,
+        "notes": list(sfm.notes) + _unusable_note(sfm),
     }

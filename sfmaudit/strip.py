@@ -149,3 +149,32 @@ def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def release_size(sfm: SfmMap, spec: StripSpec | None) -> dict[str, int] | None:
+    """Bytes of the model files and database the variant would ship (written to a scratch dir)."""
+    source = sfm.source
+    if source is None or source.model_format not in ("bin", "txt"):
+        return None
+    if spec is None:
+        folder, database = Path(source.model_dir), source.database
+    else:
+        scratch = Path(tempfile.mkdtemp(prefix=".sfmaudit-size-"))
+        try:
+            write_stripped(sfm, spec, scratch / "map")
+            return _sizes(scratch / "map", scratch / "map" / "database.db")
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+    return _sizes(folder, database)
+
+
+def _sizes(folder: Path, database: Path | None) -> dict[str, int]:
+    """Model bytes (cameras, images, points3D) and database bytes."""
+    model = sum(
+        (folder / f"{n}.{e}").stat().st_size
+        for n in ("cameras", "images", "points3D")
+        for e in ("bin", "txt")
+        if (folder / f"{n}.{e}").is_file()
+    )
+    db_bytes = database.stat().st_size if database is not None and database.is_file() else 0
+    return {"model_bytes": model, "database_bytes": db_bytes}

@@ -33,9 +33,12 @@ class View:
     image_id: int | None = None
     photo: Path | None = None
     note: str | None = None  # why it cannot be scored, when known before rendering
+    frame: str = "centre"  # "full": the whole image; "centre": its central square (the paper's)
 
     def crop(self, size: int) -> Crop:
-        """The centre window the feature map covers."""
+        """The window the feature map covers, its short side `size` pixels."""
+        if self.frame == "full":
+            return Crop.full(self.camera.width, self.camera.height, size)
         return Crop.center(self.camera.width, self.camera.height, size)
 
     def describe(self) -> dict:
@@ -74,7 +77,7 @@ def farthest_point_sample(points: np.ndarray, count: int, seed: int) -> np.ndarr
 
 def _main_camera(sfm: SfmMap, size: int) -> pycolmap.Camera:
     """The camera most images use (lowest id on ties); a PINHOLE of 60° if there is none."""
-    counts = Counter(im.camera_id for im in sfm.images.values())
+    counts = Counter(im.camera_id for im in sfm.images.values() if not getattr(im, "problem", None))
     if counts:
         best = min(counts, key=lambda cid: (-counts[cid], cid))
         if best in sfm.cameras:
@@ -164,7 +167,9 @@ def _place(
     return look_at(position, target, up)
 
 
-def virtual_views(sfm: SfmMap, count: int, seed: int, size: int, start: int = 0) -> list[View]:
+def virtual_views(
+    sfm: SfmMap, count: int, seed: int, size: int, start: int = 0, frame: str = "centre"
+) -> list[View]:
     """`count` cameras, with the map's main intrinsics, each aimed at one dense region."""
     if count <= 0 or sfm.num_points == 0:
         return []
@@ -194,17 +199,29 @@ def virtual_views(sfm: SfmMap, count: int, seed: int, size: int, start: int = 0)
                 camera,
                 pose,
                 note="virtual viewpoint: no photo",
+                frame=frame,
             )
         )
     return views
 
 
 def plan_views(
-    sfm: SfmMap, max_cameras: int | None, virtual: int, seed: int, size: int
+    sfm: SfmMap,
+    max_cameras: int | None,
+    virtual: int,
+    seed: int,
+    size: int,
+    frame: str = "centre",
 ) -> tuple[list[View], list[str]]:
-    """Registered views (all, or `max_cameras` spread out) plus virtual ones where needed."""
+    """Registered views (all, or `max_cameras` spread out) plus virtual ones where needed.
+
+    Images that cannot be attacked (a degenerate camera, a bad name: `MapImage.problem`) are
+    kept as views that are never rendered, so the report says why each one was not scored.
+    """
     images = [sfm.images[i] for i in sorted(sfm.images)]
     posed = [im for im in images if im.cam_from_world is not None]
+    broken = [im for im in posed if getattr(im, "problem", None)]
+    posed = [im for im in posed if not getattr(im, "problem", None)]
     notes = []
     if max_cameras is not None and max_cameras < len(posed):
         centres = camera_centres([im.cam_from_world for im in posed])
@@ -224,15 +241,33 @@ def plan_views(
                 im.image_id,
                 photo,
                 None if photo else "no photo",
+                frame,
             )
         )
-    missing = sum(v.photo is None for v in views)
+    for im in broken:
+        camera = sfm.cameras.get(im.camera_id) or _main_camera(sfm, size)
+        views.append(
+            View(
+                len(views),
+                im.name,
+                "unusable",
+                camera,
+                im.cam_from_world,
+                im.image_id,
+                None,
+                f"not attacked: {im.problem}",
+                frame,
+            )
+        )
+    missing = sum(v.photo is None and v.kind == "registered" for v in views)
     if unposed:
         notes.append(f"{unposed} images have no pose: they cannot be rendered")
+    if broken:
+        notes.append(f"{len(broken)} images cannot be attacked (each camera's note says why)")
     if missing:
         notes.append(f"{missing} cameras have no photo: reconstructed, not scored")
     if (unposed or missing) and virtual > 0:
-        extra = virtual_views(sfm, virtual, seed, size, start=len(views))
+        extra = virtual_views(sfm, virtual, seed, size, start=len(views), frame=frame)
         views += extra
         notes.append(f"{len(extra)} virtual viewpoints aimed at the densest points, not scored")
     return views, notes

@@ -20,7 +20,7 @@ from sfmaudit import report
 from sfmaudit.cli import main
 from sfmaudit.errors import InputError
 from sfmaudit.gate import parse_gate
-from sfmaudit.report import ReportFolder, check_output, junit_xml, ssim_plot
+from sfmaudit.report import ReportFolder, camera_plot, check_output, junit_xml
 
 HOSTILE = 'x"><script>alert(1)</script><img src=q onerror=alert(2)>&amp;\x1b[31m.png'
 VOID = {
@@ -171,7 +171,7 @@ def test_scan_report_parses_and_references_only_existing_files(hostile):
     summary = json.loads((out / "summary.json").read_text())
     thumbs = {out / p for c in summary["cameras"] for p in c["thumbs"].values()}
     assert {p.resolve() for p in thumbs} <= set(refs)
-    assert len(thumbs) == 4 * 6  # points, reconstruction, photo, error for each camera
+    assert len(thumbs) == 5 * 6  # points, reconstruction, reference, photo, error per camera
     assert sorted(p.name for p in out.iterdir()) == [
         "junit.xml",
         "report.html",
@@ -216,11 +216,11 @@ def test_compare_report_parses(compared):
     checker = _parse(html)
     _local_refs(compared, checker)
     summary = json.loads((compared / "summary.json").read_text())
-    assert summary["schema"] == "sfmaudit.compare/1"
+    assert summary["schema"] == "sfmaudit.compare/2"
     assert checker.tags.count("polyline") >= 3  # one line per variant
     for label in ("unstripped", "no color", "keep 50%"):
         assert label in html
-    assert "Variants, ranked by leakage removed" in html
+    assert "Variants, ranked by leak removed" in html
 
 
 @pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
@@ -338,10 +338,10 @@ def test_report_folder_discards_on_error(tmp_path):
 # ---------------------------------------------------------------- pieces
 
 
-def test_ssim_plot_geometry():
+def test_camera_plot_geometry_names_cameras_and_keeps_gate_labels_off_the_data():
     gate = parse_gate(["ssim>0.5", "worst_ssim>0.7", "mae<0.1"])
-    plot = ssim_plot(
-        ["a", "b", "c", "d"], [("base", [0.2, None, 0.9, 0.4]), ("x", [0.1] * 4)], gate
+    plot = camera_plot(
+        ["a", "b", "c", "d"], [("base", [0.2, None, 0.9, 0.4]), ("x", [0.1] * 4)], gate, "ssim"
     )
     first = plot["lines"][0]
     assert len(first["dots"]) == 3 and len(first["runs"]) == 2  # the gap splits the line
@@ -349,8 +349,11 @@ def test_ssim_plot_geometry():
     assert ys[1] < ys[2] < ys[0]  # SSIM 0.9 is highest on screen, 0.2 lowest
     assert plot["top"] <= min(ys) and max(ys) <= plot["bottom"]
     assert [g["label"] for g in plot["gates"]] == ["mean_ssim>0.5", "worst_ssim>0.7"]
+    assert [x["label"] for x in plot["xlabels"]] == ["a", "b", "c", "d"]
+    # Threshold labels are drawn in the right margin, right of every data point.
+    assert max(d["x"] for line in plot["lines"] for d in line["dots"]) < plot["right"]
     assert not plot["empty"]
-    assert ssim_plot(["a"], [("base", [None])], gate)["empty"]
+    assert camera_plot(["a"], [("base", [None])], gate)["empty"]
 
 
 def test_junit_survives_characters_xml_cannot_hold():

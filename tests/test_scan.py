@@ -41,137 +41,12 @@ from sfmaudit.viewpoints import (
 
 needs_example = pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
 
-# A JSON Schema of summary.json as documented in sfmaudit/report.py; checked by _validate.
-NUM = {"type": ["number", "null"]}
-METRICS = {"type": "object", "properties": {"ssim": NUM, "mae": NUM, "psnr": NUM}}
-CAMERA = {
-    "type": "object",
-    "required": [
-        "index",
-        "name",
-        "kind",
-        "image_id",
-        "camera",
-        "centre",
-        "scored",
-        "note",
-        "points",
-        "visible_points",
-        "scores",
-        "gate_failures",
-        "timing_s",
-        "thumbs",
-    ],
-    "properties": {
-        "index": {"type": "integer", "minimum": 0},
-        "name": {"type": "string"},
-        "kind": {"enum": ["registered", "virtual"]},
-        "image_id": {"type": ["integer", "null"]},
-        "centre": {"type": "array", "items": {"type": "number"}},
-        "scored": {"type": "boolean"},
-        "note": {"type": ["string", "null"]},
-        "points": {"type": "integer", "minimum": 0},
-        "visible_points": {"type": "integer", "minimum": 0},
-        "scores": {
-            "type": ["object", "null"],
-            "required": ["ssim", "mae", "psnr"],
-            "properties": METRICS["properties"],
-        },
-        "gate_failures": {"type": "array", "items": {"type": "string"}},
-        "timing_s": {"type": "object"},
-        "thumbs": {"type": "object"},
-    },
-}
-AGG = {
-    "type": "object",
-    "required": ["cameras", "scored", "mean", "median", "worst", "worst_camera"],
-    "properties": {
-        "cameras": {"type": "integer"},
-        "scored": {"type": "integer"},
-        "mean": METRICS,
-        "median": METRICS,
-        "worst": METRICS,
-        "worst_camera": {"type": "object"},
-    },
-}
-VARIANT = {
-    "type": "object",
-    "required": [
-        "label",
-        "strip",
-        "attack",
-        "fallback_reason",
-        "variant",
-        "attrs",
-        "visibility",
-        "visib_threshold",
-        "refine",
-        "models",
-        "verdict",
-        "triggered",
-        "gate_results",
-        "aggregate",
-        "cameras",
-    ],
-    "properties": {
-        "label": {"type": "string"},
-        "attack": {"enum": ["cascade", "interpolation"]},
-        "variant": {"enum": ["z", "zC", "zD", "zDC"]},
-        "visibility": {"enum": ["net", "sparse", "none"]},
-        "refine": {"type": "boolean"},
-        "models": {
-            "type": "array",
-            "items": {"type": "object", "required": ["net", "variant", "file", "sha256"]},
-        },
-        "verdict": {"enum": ["pass", "leak", "unscored"]},
-        "triggered": {"type": "array", "items": {"type": "string"}},
-        "gate_results": {
-            "type": "array",
-            "items": {"type": "object", "required": ["threshold", "value", "crossed"]},
-        },
-        "aggregate": AGG,
-        "cameras": {"type": "array", "items": CAMERA},
-    },
-}
-HEAD = [
-    "schema",
-    "tool",
-    "created_utc",
-    "command",
-    "size",
-    "seed",
-    "map",
-    "view_notes",
-    "gate",
-    "versions",
-]
-SCAN_SCHEMA = {
-    "type": "object",
-    "required": [*HEAD, "exit_code", *VARIANT["required"]],
-    "properties": {
-        **VARIANT["properties"],
-        "schema": {"enum": ["sfmaudit.scan/1"]},
-        "exit_code": {"enum": [0, 1, 2]},
-        "size": {"type": "integer"},
-        "gate": {"type": "object", "required": ["fail_on", "defaults"]},
-        "versions": {"type": "object", "required": ["sfmaudit", "onnxruntime"]},
-    },
-}
-COMPARE_SCHEMA = {
-    "type": "object",
-    "required": [*HEAD, "baseline", "ranking", "variants"],
-    "properties": {
-        "schema": {"enum": ["sfmaudit.compare/1"]},
-        "ranking": {"type": "array", "items": {"type": "string"}},
-        "variants": {
-            "type": "array",
-            "items": {
-                **VARIANT,
-                "required": [*VARIANT["required"], "delta", "leakage_removed", "rank"],
-            },
-        },
-    },
-}
+# The JSON Schema of summary.json, as published under docs/; checked by _validate.
+SUMMARY_SCHEMA = json.loads(
+    (Path(__file__).parents[1] / "docs" / "summary.schema.json").read_text(encoding="utf-8")
+)
+SCAN_SCHEMA = {"$ref": "#/$defs/scan"}
+COMPARE_SCHEMA = {"$ref": "#/$defs/compare"}
 _TYPES = {
     "object": dict,
     "array": list,
@@ -184,7 +59,12 @@ _TYPES = {
 
 
 def _validate(value, schema: dict, where: str = "$") -> None:
-    """A small JSON Schema subset: type, enum, required, properties, items, minimum."""
+    """JSON Schema subset: local $ref, allOf, type, enum, required, properties, items, minimum."""
+    if "$ref" in schema:
+        name = schema["$ref"].removeprefix("#/$defs/")
+        _validate(value, SUMMARY_SCHEMA["$defs"][name], where)
+    for sub in schema.get("allOf", []):
+        _validate(value, sub, where)
     if "type" in schema:
         kinds = [schema["type"]] if isinstance(schema["type"], str) else schema["type"]
         ok = any(
@@ -252,14 +132,16 @@ def test_threshold_rejects(text):
 def test_gate_splits_commas_and_repeats():
     gate = parse_gate(["ssim>0.5,mae<0.1", "worst_ssim>0.7"])
     assert [t.text for t in gate] == ["mean_ssim>0.5", "mean_mae<0.1", "worst_ssim>0.7"]
-    assert [t.text for t in parse_gate(DEFAULT_FAIL_ON)] == ["mean_ssim>0.5", "worst_ssim>0.7"]
+    assert [t.text for t in parse_gate(DEFAULT_FAIL_ON)] == [
+        Threshold.parse(d).text for d in DEFAULT_FAIL_ON
+    ]
     with pytest.raises(ValueError):
         parse_gate([" , "])
 
 
 def _result(name: str, ssim: float | None, mae: float = 0.2, psnr: float = 15.0):
     """A camera name with given scores (None: unscored), as `aggregate` takes them."""
-    return name, None if ssim is None else Scores(mae=mae, ssim=ssim, psnr=psnr)
+    return name, None if ssim is None else Scores(mae=mae, ssim=ssim, psnr=psnr).to_dict()
 
 
 def test_aggregate_worst_is_the_most_leaking_camera():
@@ -296,8 +178,9 @@ def test_judge_mean_threshold():
 
 def test_camera_failures_use_the_camera_value():
     gate = parse_gate(["median_ssim>0.5", "mae<0.1"])
-    assert camera_failures(Scores(mae=0.3, ssim=0.6, psnr=10), gate)[0].startswith("ssim>0.5")
-    assert camera_failures(Scores(mae=0.3, ssim=0.4, psnr=10), gate) == []
+    assert camera_failures({"mae": 0.3, "ssim": 0.6, "psnr": 10}, gate)[0].startswith("ssim>0.5")
+    assert camera_failures({"mae": 0.3, "ssim": 0.4, "psnr": 10}, gate) == []
+    assert camera_failures({"mae": 0.3, "ssim": 0.4}, parse_gate(["leak>0"])) == []  # absent
     assert camera_failures(None, gate) == []
     assert not Threshold.parse("ssim>0").holds(math.nan)
 
@@ -639,7 +522,9 @@ def test_compare_variants_same_cameras(project, tmp_path):
     for v in summary["variants"][1:]:
         want = v["aggregate"]["mean"]["ssim"] - base["aggregate"]["mean"]["ssim"]
         assert v["delta"]["ssim"] == pytest.approx(want)
-        assert v["leakage_removed"] == pytest.approx(-want)
+        leak = v["aggregate"]["mean"]["leak"] - base["aggregate"]["mean"]["leak"]
+        assert v["delta"]["leak"] == pytest.approx(leak)
+        assert v["leakage_removed"] == pytest.approx(-leak) and v["leakage_removed"] >= 0
     removed = [
         next(v for v in summary["variants"] if v["label"] == label)["leakage_removed"]
         for label in summary["ranking"]

@@ -9,6 +9,8 @@ from pathlib import Path
 import click
 from click.core import ParameterSource
 
+from ..errors import InputError
+
 DIR = click.Path(path_type=Path, file_okay=False)
 ATTRS = ("z", "D", "C")
 
@@ -26,7 +28,24 @@ def _names(value: str | None) -> tuple[str, ...]:
     return tuple(n for n in (value or "").split(",") if n)
 
 
-@click.group()
+class TrainGroup(click.Group):
+    """`train` subcommands; torch missing is one line and exit 2, not a traceback and exit 1."""
+
+    def invoke(self, ctx: click.Context):
+        """Run the subcommand, turning a failed `import torch` into an InputError."""
+        try:
+            return super().invoke(ctx)
+        except ImportError as e:
+            if (e.name or "").split(".")[0] != "torch":
+                raise
+            command = f"sfmaudit train {ctx.invoked_subcommand}"
+            raise InputError(
+                "torch",
+                f"not installed: `{command}` needs the train extra (pip install -e '.[train]')",
+            ) from None
+
+
+@click.group(cls=TrainGroup)
 def train() -> None:
     """Train the VisibNet/CoarseNet/RefineNet cascade (needs the `train` extra: torch)."""
 
@@ -76,7 +95,6 @@ def build(
     """Run SfM on every DATA_DIR/<scene>/images/ and cache what training needs in CACHE_DIR."""
     from rich.console import Console
 
-    from ..errors import InputError
     from .build import BuildOptions, build_scene, quiet_colmap, scene_dirs
 
     opts = BuildOptions(

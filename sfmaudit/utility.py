@@ -1,0 +1,670 @@
+"""Localisation utility of a map variant: how well held-out photos still localise against it.
+
+A map is released to localise cameras, so each stripped variant is also scored on what it still
+does. A query is a registered image with a photo, treated as a photo the map has never seen:
+
+1. Leave-one-out (`held_out_points`): the query's observations leave every track, points with
+   fewer than two observations left are dropped, and each remaining point takes the descriptor
+   of one of its remaining track elements (seeded). The query's own descriptors never reach the
+   matcher. A subsampled variant only offers its own points.
+2. SIFT on the photo exactly as COLMAP extracts it (`extract_query_features`: COLMAP's decoder,
+   grey conversion, rescaling and uint8 RootSIFT bytes; bit-identical to the database's rows for
+   the same options), with the map's options where the database reveals them
+   (`sift_settings_from_database`), else COLMAP's defaults. Cached per photo: N variants pay
+   for one extraction per query.
+3. Mutual nearest neighbours with Lowe's ratio test (0.8, COLMAP's default), brute force on
+   float32 unit vectors through BLAS (`match_descriptors`): exact and deterministic, 6-19x faster
+   than OpenCV's brute force and 2-5x faster than faiss's exact search; FLANN only wins past
+   ~40k points, and only approximately (bench/results/utility.md). No index could be shared between
+   queries anyway: each sees its own held-out point set.
+4. `pycolmap.estimate_and_refine_absolute_pose` (LO-RANSAC at 12 px, hloc's and COLMAP's
+   default, then refinement) with the camera's own intrinsics. A query counts as localised with
+   at least MIN_INLIERS inliers; its pose is compared with the map's.
+
+Recall thresholds (translation, rotation). With `scale` (metres per map unit) they are hloc's:
+(0.25 m, 2°), (0.5 m, 5°), (5 m, 10°). Without it the map's units are arbitrary (SfM fixes no
+gauge), so they are fractions of the scene extent, the median distance of the map's camera
+centres to their centroid: (1 %, 2°), (2.5 %, 5°), (10 %, 10°). For a scene 25 m across that is
+0.25 m, 0.63 m and 2.5 m, near hloc's fine and medium bins; in a 3 m room, 3 cm, 7.5 cm, 30 cm.
+Recall is over every query tried; median errors are over the localised queries only.
+
+Limits: the points keep the positions bundle adjustment gave them with the query's observations
+(re-triangulating without it needs the mapper), so errors are a floor for a truly new photo.
+Build the DescriptorSource once from the unstripped map and pass it to every variant.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pycolmap
+
+from . import database as db
+from .errors import InputError
+from .sfmmap import SfmMap
+
+RATIO = 0.8
+RANSAC_MAX_ERROR_PX = 12.0
+MIN_INLIERS = 12  # fewer is a guess, not a localisation (COLMAP's registration asks for 30)
+METRIC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # metres, degrees (hloc)
+RELATIVE_THRESHOLDS = ((0.01, 2.0), (0.025, 5.0), (0.10, 10.0))  # fraction of extent, degrees
+_MATCH_BLOCK_FLOATS = 1 << 23  # 32 MB similarity block, whatever the map's size
+_BASE_MIN_SCALE = 0.8  # smallest SIFT scale (px) at COLMAP's defaults: first_octave -1, full size
+
+
+# ------------------------------------------------------------------ inputs
+
+
+@dataclass(frozen=True, eq=False)
+class Query:
+    """A registered image used as a query: its camera, the map's pose for it and its photo."""
+
+    image_id: int
+    name: str
+    camera: pycolmap.Camera
+    cam_from_world: np.ndarray  # (3, 4) float64, the reference pose
+    photo: Path
+
+
+def queries_from_map(sfm: SfmMap, count: int | None = None, seed: int = 0) -> list[Query]:
+    """Registered images with a pose and a photo: all, or a seeded sample of `count`."""
+    found = []
+    for image_id, image in sorted(sfm.images.items()):
+        photo = sfm.photo_path(image)
+        if photo is not None and image.cam_from_world is not None:
+            camera = sfm.cameras[image.camera_id]
+            found.append(Query(image_id, image.name, camera, image.cam_from_world, photo))
+    if count is not None and count < len(found):
+        pick = np.random.default_rng(seed).choice(len(found), count, replace=False)
+        found = [found[i] for i in sorted(pick)]
+    return found
+
+
+class DescriptorSource(Protocol):
+    """Descriptors of track elements, addressed by (model image_id, point2D_idx)."""
+
+    def lookup(self, image_ids: np.ndarray, point2D_idxs: np.ndarray) -> np.ndarray:
+        """(E, 128) uint8 descriptors of the E elements asked for."""
+        ...
+
+
+def _element_keys(image_ids: np.ndarray, point2D_idxs: np.ndarray) -> np.ndarray:
+    """One int64 key per (image_id, point2D_idx)."""
+    return (np.asarray(image_ids, np.int64) << 32) | np.asarray(point2D_idxs, np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class ArrayDescriptors:
+    """A DescriptorSource held in memory, sorted by element key."""
+
+    keys: np.ndarray  # (E,) int64, sorted
+    descriptors: np.ndarray  # (E, 128) uint8, in key order
+
+    @classmethod
+    def from_elements(
+        cls, image_ids: np.ndarray, point2D_idxs: np.ndarray, descriptors: np.ndarray
+    ) -> ArrayDescriptors:
+        """From aligned arrays, e.g. a TrainScene's track elements and `track_descriptors`."""
+        keys = _element_keys(image_ids, point2D_idxs)
+        order = np.argsort(keys, kind="stable")
+        return cls(keys[order], np.ascontiguousarray(descriptors[order], np.uint8))
+
+    def lookup(self, image_ids: np.ndarray, point2D_idxs: np.ndarray) -> np.ndarray:
+        """(E, 128) uint8 descriptors of the elements asked for; ValueError if one is unknown."""
+        keys = _element_keys(image_ids, point2D_idxs)
+        at = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        if len(keys) and (not len(self.keys) or (self.keys[at] != keys).any()):
+            raise ValueError("descriptor source lacks some track elements of the map")
+        return self.descriptors[at]
+
+
+def database_descriptors(sfm: SfmMap, database: Path | None = None) -> ArrayDescriptors | None:
+    """Every track element's descriptor, read once from the map's database (read-only)."""
+    path = database or (sfm.source.database if sfm.source is not None else None)
+    if path is None or sfm.descriptors is None:
+        return None
+    by_name = db.read_images(path)
+    unique = np.unique(sfm.track_image_ids)
+    to_db = np.zeros(len(unique), np.int64)
+    for k, image_id in enumerate(unique.tolist()):
+        image = sfm.images.get(image_id)
+        if image is None:
+            raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
+        if image.name not in by_name:
+            raise InputError(path, f"image '{image.name}' of the model is not in the database")
+        to_db[k] = by_name[image.name].image_id
+    db_ids = to_db[np.searchsorted(unique, sfm.track_image_ids)]
+    descs = db.read_keypoint_descriptors(path, db_ids, sfm.track_point2D_idxs)
+    return ArrayDescriptors.from_elements(sfm.track_image_ids, sfm.track_point2D_idxs, descs)
+
+
+# ------------------------------------------------------------------ query features
+
+
+@dataclass(frozen=True)
+class SiftSettings:
+    """The SIFT options that decide which keypoints a query shares with the map."""
+
+    max_num_features: int = 8192
+    max_image_size: int = 3200
+    first_octave: int = -1
+    max_num_orientations: int = 2
+    peak_threshold: float = 0.02 / 3
+    upright: bool = False
+    estimate_affine_shape: bool = False
+
+    def options(self, max_keypoints: int) -> pycolmap.FeatureExtractionOptions:
+        """pycolmap options, one thread, at most `max_keypoints` features."""
+        opts = pycolmap.FeatureExtractionOptions(num_threads=1)
+        opts.max_image_size = self.max_image_size
+        sift = opts.sift
+        sift.max_num_features = min(self.max_num_features, max_keypoints)
+        sift.first_octave = self.first_octave
+        sift.max_num_orientations = self.max_num_orientations
+        sift.peak_threshold = self.peak_threshold
+        sift.upright = self.upright
+        sift.estimate_affine_shape = self.estimate_affine_shape
+        return opts
+
+
+def _scales_angles(kps: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Scale and orientation of COLMAP keypoints, None for bare (x, y) rows."""
+    if kps.shape[1] == 4:
+        return kps[:, 2], kps[:, 3]
+    if kps.shape[1] == 6:
+        return np.hypot(kps[:, 2], kps[:, 4]), np.arctan2(kps[:, 4], kps[:, 2])
+    return None
+
+
+def sift_settings_from_database(path: Path, sample: int = 8) -> SiftSettings:
+    """COLMAP defaults, corrected by what the stored keypoints of `sample` images reveal."""
+    counts = db.keypoint_counts(path)
+    ids = sorted(counts, key=lambda i: -counts[i])[:sample]
+    kps = [k for k in db.read_keypoints(path, set(ids)).values() if len(k)]
+    info = [(k, _scales_angles(k)) for k in kps]
+    info = [(k, sa) for k, sa in info if sa is not None]
+    if not info:
+        return SiftSettings()
+    scale = np.concatenate([sa[0] for _, sa in info])
+    angle = np.concatenate([sa[1] for _, sa in info])
+    # Each octave up (or halving of the image) doubles the smallest scale found.
+    level = int(np.clip(np.round(np.log2(max(scale.min(), 1e-6) / _BASE_MIN_SCALE)), 0, 4))
+    # A second orientation repeats a keypoint's position; one per keypoint repeats almost none.
+    repeats = np.mean([1 - len(np.unique(k[:, :2], axis=0)) / len(k) for k, _ in info])
+    # A similarity keeps a11 = a22 and a12 = -a21; affine shapes break that.
+    affine = any(
+        k.shape[1] == 6
+        and (np.abs(k[:, [2, 3]] - k[:, [5, 4]] * [1, -1]).max(1) > 1e-3 * sa[0]).any()
+        for k, sa in info
+    )
+    # A cap shows as many images stopping at exactly the same count.
+    top = max(counts.values())
+    capped = sum(c == top for c in counts.values()) >= max(2, len(counts) // 5)
+    return SiftSettings(
+        max_num_features=top if capped else SiftSettings.max_num_features,
+        first_octave=-1 + level,
+        max_num_orientations=2 if repeats > 0.05 else 1,
+        upright=bool(np.abs(angle).max() < 1e-6),
+        estimate_affine_shape=affine,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class QueryFeatures:
+    """SIFT of one photo: keypoints in its pixels (COLMAP convention) and uint8 descriptors."""
+
+    keypoints: np.ndarray  # (K, 2) float64
+    descriptors: np.ndarray  # (K, 128) uint8
+    width: int
+    height: int
+    seconds: float
+
+
+@functools.lru_cache(maxsize=4)
+def _extractor(settings: SiftSettings, max_keypoints: int) -> pycolmap.FeatureExtractor:
+    """One CPU SIFT extractor per setting, created quietly."""
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2  # COLMAP announces every extractor it creates
+    try:
+        return pycolmap.FeatureExtractor.create(
+            settings.options(max_keypoints), pycolmap.Device.cpu
+        )
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
+@functools.lru_cache(maxsize=256)  # ~0.6 MB per photo at 4096 keypoints
+def _extract(
+    photo: str, mtime_ns: int, settings: SiftSettings, max_keypoints: int
+) -> QueryFeatures:
+    """Uncached body of extract_query_features; the mtime invalidates an edited photo."""
+    start = time.perf_counter()
+    bitmap = pycolmap.Bitmap.read(photo, False)
+    if bitmap is None:
+        raise InputError(photo, "cannot read the photo")
+    width, height = bitmap.width, bitmap.height
+    limit = settings.options(max_keypoints).eff_max_image_size()
+    if max(width, height) > limit:
+        # COLMAP's reader: shrink to fit, extract, scale the keypoints back to the photo.
+        shrink = max(width, height) / limit
+        bitmap.rescale(round(width / shrink), round(height / shrink))
+    keypoints, descriptors = _extractor(settings, max_keypoints).extract(bitmap)
+    rows = np.array([(k.x, k.y, k.compute_scale()) for k in keypoints], np.float64).reshape(-1, 3)
+    descs = np.ascontiguousarray(descriptors.data, np.uint8).reshape(-1, 128)
+    if len(rows) > max_keypoints:
+        # COLMAP caps whole octaves, so it can return more; keep the largest scales, as it means to.
+        keep = np.sort(np.argsort(-rows[:, 2], kind="stable")[:max_keypoints])
+        rows, descs = rows[keep], descs[keep]
+    xy = rows[:, :2] * [width / bitmap.width, height / bitmap.height]
+    return QueryFeatures(xy, descs, width, height, time.perf_counter() - start)
+
+
+def extract_query_features(
+    photo: Path, settings: SiftSettings = SiftSettings(), max_keypoints: int = 4096
+) -> QueryFeatures:
+    """SIFT of `photo` as COLMAP extracts it (at most `max_keypoints`), cached per photo."""
+    try:
+        mtime = Path(photo).stat().st_mtime_ns
+    except OSError as e:
+        raise InputError(photo, f"cannot read the photo ({e.strerror})") from None
+    return _extract(str(photo), mtime, settings, max_keypoints)
+
+
+# ------------------------------------------------------------------ matching and pose
+
+
+def held_out_points(
+    sfm: SfmMap, image_id: int, rng: np.random.Generator, element_point: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points still seen twice without `image_id`, and (image_id, point2D_idx) of one other view."""
+    if element_point is None:
+        element_point = np.repeat(np.arange(sfm.num_points), sfm.track_lengths)
+    others = np.flatnonzero(sfm.track_image_ids != image_id)
+    counts = np.bincount(element_point[others], minlength=sfm.num_points)
+    points = np.flatnonzero(counts >= 2)
+    starts = np.cumsum(counts) - counts  # the kept elements of each point are contiguous
+    u = rng.random(len(points))
+    pick = starts[points] + np.minimum((u * counts[points]).astype(np.int64), counts[points] - 1)
+    chosen = others[pick]
+    return points, sfm.track_image_ids[chosen], sfm.track_point2D_idxs[chosen]
+
+
+def _unit(descriptors: np.ndarray) -> np.ndarray:
+    """float32 rows scaled to unit length."""
+    out = descriptors.astype(np.float32)
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-6)
+    return out
+
+
+def match_descriptors(query: np.ndarray, points: np.ndarray, ratio: float = RATIO) -> np.ndarray:
+    """(M, 2) pairs (query row, point row): mutual nearest neighbours passing the ratio test."""
+    if len(query) == 0 or len(points) == 0:
+        return np.zeros((0, 2), np.int64)
+    q, p = _unit(query), _unit(points)
+    best = np.full(len(q), -np.inf, np.float32)
+    second = np.full(len(q), -np.inf, np.float32)
+    best_at = np.zeros(len(q), np.int64)
+    rows = np.arange(len(q))
+    step = max(1, _MATCH_BLOCK_FLOATS // len(q))
+    for lo in range(0, len(p), step):
+        sim = q @ p[lo : lo + step].T
+        top = sim.argmax(1)
+        top_sim = sim[rows, top]
+        sim[rows, top] = -np.inf
+        runner = sim.max(1) if sim.shape[1] > 1 else np.full(len(q), -np.inf, np.float32)
+        # Merge this block's top two into the running top two.
+        new_best = top_sim > best
+        second = np.where(new_best, np.maximum(best, runner), np.maximum(second, top_sim))
+        best_at = np.where(new_best, lo + top, best_at)
+        best = np.where(new_best, top_sim, best)
+    dist1 = np.sqrt(np.maximum(2 - 2 * best, 0))
+    dist2 = np.sqrt(np.maximum(2 - 2 * second, 0))  # -inf similarity: no runner-up, always passes
+    passed = np.flatnonzero(dist1 < ratio * dist2)
+    # The mutual check only needs the points some query chose: a (K, <=K) product, not (K, N).
+    chosen, slot = np.unique(best_at[passed], return_inverse=True)
+    back = (q @ p[chosen].T).argmax(0) if len(chosen) else np.zeros(0, np.int64)
+    keep = passed[back[slot] == passed]
+    return np.stack([keep, best_at[keep]], 1)
+
+
+def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """Rotation error (degrees) and camera-centre distance between two cam_from_world (3, 4)."""
+    r_est, r_true = estimate[:, :3], truth[:, :3]
+    cos = (np.trace(r_est @ r_true.T) - 1) / 2
+    centre_est = -r_est.T @ estimate[:, 3]
+    centre_true = -r_true.T @ truth[:, 3]
+    angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return angle, float(np.linalg.norm(centre_est - centre_true))
+
+
+def scene_extent(sfm: SfmMap) -> float:
+    """Median distance of the map's camera centres to their centroid (map units)."""
+    poses = [im.cam_from_world for im in sfm.images.values() if im.cam_from_world is not None]
+    if not poses:
+        return 0.0
+    centres = np.array([-p[:, :3].T @ p[:, 3] for p in poses])
+    return float(np.median(np.linalg.norm(centres - centres.mean(0), axis=1)))
+
+
+def metric_scale(sfm: SfmMap, true_cam_from_world: dict[str, np.ndarray]) -> float:
+    """Metres per map unit: spread of the true camera centres over the map's, by image name."""
+    est, ref = [], []
+    for image in sfm.images.values():
+        true = true_cam_from_world.get(image.name)
+        if true is not None and image.cam_from_world is not None:
+            est.append(-image.cam_from_world[:, :3].T @ image.cam_from_world[:, 3])
+            ref.append(-true[:, :3].T @ true[:, 3])
+    if len(est) < 2:
+        raise ValueError("fewer than two images with a true pose: no scale")
+    est, ref = np.array(est), np.array(ref)
+    return float(np.linalg.norm(ref - ref.mean(0)) / np.linalg.norm(est - est.mean(0)))
+
+
+def _estimate_pose(
+    xy: np.ndarray, xyz: np.ndarray, camera: pycolmap.Camera, seed: int
+) -> tuple[np.ndarray | None, int]:
+    """cam_from_world (3, 4) and inlier count from 2D-3D matches, (None, 0) on failure."""
+    if len(xy) < 4:
+        return None, 0
+    options = pycolmap.AbsolutePoseEstimationOptions()
+    options.ransac.max_error = RANSAC_MAX_ERROR_PX
+    options.ransac.random_seed = seed
+    result = pycolmap.estimate_and_refine_absolute_pose(xy, xyz, camera, options)
+    if result is None:
+        return None, 0
+    return np.asarray(result["cam_from_world"].matrix(), np.float64), int(result["num_inliers"])
+
+
+# ------------------------------------------------------------------ results
+
+
+@dataclass(frozen=True)
+class Threshold:
+    """A recall bin: translation (map units) and rotation below which a pose is correct."""
+
+    translation: float
+    rotation_deg: float
+    label: str  # "0.25 m, 2°" or "1% of extent, 2°"
+
+
+def thresholds(extent: float, scale: float | None) -> tuple[Threshold, ...]:
+    """hloc's metric bins with `scale` (metres per map unit), else fractions of `extent`."""
+    if scale is not None:
+        return tuple(
+            Threshold(m / scale, deg, f"{m:g} m, {deg:g}°") for m, deg in METRIC_THRESHOLDS
+        )
+    return tuple(
+        Threshold(f * extent, deg, f"{f:.1%} of extent, {deg:g}°".replace(".0%", "%"))
+        for f, deg in RELATIVE_THRESHOLDS
+    )
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """One query against one variant; errors are None when it did not localise."""
+
+    image_id: int
+    name: str
+    points: int  # matchable after leave-one-out
+    keypoints: int
+    matches: int
+    inliers: int
+    rotation_deg: float | None
+    translation: float | None  # map units
+    seconds: float  # leave-one-out, matching and pose; extraction is counted apart
+
+    @property
+    def localised(self) -> bool:
+        """Whether a pose with enough inliers came back."""
+        return self.rotation_deg is not None
+
+
+def _finite(x: float | None, digits: int = 6) -> float | None:
+    """JSON-safe float to `digits` significant digits: None for missing, NaN or infinite."""
+    return None if x is None or not np.isfinite(x) else float(f"{x:.{digits}g}")
+
+
+def _median(values: list[float]) -> float | None:
+    """Median, None when empty."""
+    return float(np.median(values)) if values else None
+
+
+@dataclass(frozen=True)
+class Utility:
+    """How well one map variant localises the queries, and what the variant keeps."""
+
+    points: int
+    observations: int
+    descriptors: bool
+    reason: str | None  # why the variant cannot localise at all, else None
+    scale: float | None  # metres per map unit, if known
+    extent: float  # map units
+    thresholds: tuple[Threshold, ...]
+    results: tuple[QueryResult, ...]
+    extract_seconds: float  # mean SIFT time per query photo (paid once, then cached)
+
+    @property
+    def tried(self) -> int:
+        """Queries tried."""
+        return len(self.results)
+
+    @property
+    def localised(self) -> int:
+        """Queries that got a pose."""
+        return sum(r.localised for r in self.results)
+
+    @property
+    def recall(self) -> tuple[float, ...]:
+        """Fraction of the tried queries within each threshold."""
+        return tuple(
+            sum(
+                r.localised and r.translation <= t.translation and r.rotation_deg <= t.rotation_deg
+                for r in self.results
+            )
+            / max(self.tried, 1)
+            for t in self.thresholds
+        )
+
+    @property
+    def median_rotation_deg(self) -> float | None:
+        """Median rotation error of the localised queries."""
+        return _median([r.rotation_deg for r in self.results if r.localised])
+
+    @property
+    def median_translation(self) -> float | None:
+        """Median camera-centre error of the localised queries (map units)."""
+        return _median([r.translation for r in self.results if r.localised])
+
+    @property
+    def median_translation_rel(self) -> float | None:
+        """Median camera-centre error as a fraction of the scene extent."""
+        med = self.median_translation
+        return None if med is None or self.extent <= 0 else med / self.extent
+
+    @property
+    def seconds_per_query(self) -> float:
+        """Mean seconds of leave-one-out, matching and pose per query."""
+        return float(np.mean([r.seconds for r in self.results])) if self.results else 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-ready: no NaN or infinity, missing values are None."""
+        scale = self.scale
+        med = self.median_translation
+        return {
+            "points": self.points,
+            "observations": self.observations,
+            "descriptors": self.descriptors,
+            "reason": self.reason,
+            "queries_tried": self.tried,
+            "queries_localised": self.localised,
+            "recall": [
+                {
+                    "label": t.label,
+                    "translation": _finite(t.translation),
+                    "translation_m": _finite(None if scale is None else t.translation * scale),
+                    "translation_rel": _finite(
+                        t.translation / self.extent if self.extent else None
+                    ),
+                    "rotation_deg": t.rotation_deg,
+                    "recall": _finite(r),
+                }
+                for t, r in zip(self.thresholds, self.recall, strict=True)
+            ],
+            "median_rotation_deg": _finite(self.median_rotation_deg),
+            "median_translation": _finite(med),
+            "median_translation_m": _finite(None if med is None or scale is None else med * scale),
+            "median_translation_rel": _finite(self.median_translation_rel),
+            "seconds_per_query": _finite(self.seconds_per_query, 4),
+            "extract_seconds_per_query": _finite(self.extract_seconds, 4),
+            "scene_extent": _finite(self.extent),
+            "scale": _finite(scale),
+            "per_query": [
+                {
+                    "image_id": r.image_id,
+                    "name": r.name,
+                    "points": r.points,
+                    "keypoints": r.keypoints,
+                    "matches": r.matches,
+                    "inliers": r.inliers,
+                    "rotation_deg": _finite(r.rotation_deg),
+                    "translation": _finite(r.translation),
+                    "seconds": _finite(r.seconds, 4),
+                }
+                for r in self.results
+            ],
+        }
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def _camera_keypoints(feats: QueryFeatures, query: Query) -> np.ndarray:
+    """Keypoints in the camera's pixels: a photo resized since mapping is scaled back."""
+    cam = query.camera
+    if (feats.width, feats.height) == (cam.width, cam.height):
+        return feats.keypoints
+    sx, sy = cam.width / feats.width, cam.height / feats.height
+    if abs(sx / sy - 1) > 0.01:
+        raise InputError(
+            query.photo,
+            f"photo is {feats.width}x{feats.height}, its camera {cam.width}x{cam.height}",
+        )
+    return feats.keypoints * [sx, sy]
+
+
+def _localise(
+    sfm: SfmMap,
+    query: Query,
+    feats: QueryFeatures,
+    source: DescriptorSource,
+    element_point: np.ndarray,
+    seed: int,
+) -> QueryResult:
+    """Leave the query out of the map, match its photo and compare the pose with the map's."""
+    start = time.perf_counter()
+    rng = np.random.default_rng([seed, query.image_id])  # independent of query order
+    points, image_ids, point2D_idxs = held_out_points(sfm, query.image_id, rng, element_point)
+    matches = match_descriptors(feats.descriptors, source.lookup(image_ids, point2D_idxs))
+    xy = _camera_keypoints(feats, query)[matches[:, 0]]
+    pose, inliers = _estimate_pose(xy, sfm.xyz[points[matches[:, 1]]], query.camera, seed)
+    rot = trans = None
+    if pose is not None and inliers >= MIN_INLIERS:
+        rot, trans = pose_errors(pose, query.cam_from_world)
+    return QueryResult(
+        query.image_id,
+        query.name,
+        len(points),
+        len(feats.descriptors),
+        len(matches),
+        inliers,
+        rot,
+        trans,
+        time.perf_counter() - start,
+    )
+
+
+def _unusable(sfm: SfmMap, descriptors: DescriptorSource | None) -> str | None:
+    """Why the variant cannot localise with SIFT at all, or None."""
+    if sfm.descriptors is None:
+        return "the variant has no SIFT descriptors: nothing to match a photo against"
+    if descriptors is None:
+        return "no descriptor source: the query's own descriptors could not be held out"
+    return None
+
+
+def evaluate_utility(
+    sfm: SfmMap,
+    queries: Sequence[Query],
+    descriptors: DescriptorSource | None,
+    *,
+    scale: float | None,
+    seed: int,
+    sift: SiftSettings = SiftSettings(),
+    max_keypoints: int = 4096,
+) -> Utility:
+    """Localise every query against `sfm` with itself held out; recall, errors and timings."""
+    if scale is not None and not scale > 0:
+        raise ValueError(f"scale must be positive metres per map unit, got {scale}")
+    extent = scene_extent(sfm)
+    reason = _unusable(sfm, descriptors)
+    results = []
+    extract = []
+    element_point = np.repeat(np.arange(sfm.num_points), sfm.track_lengths)
+    for query in queries:
+        if reason is not None:
+            results.append(QueryResult(query.image_id, query.name, 0, 0, 0, 0, None, None, 0.0))
+            continue
+        feats = extract_query_features(query.photo, sift, max_keypoints)
+        extract.append(feats.seconds)
+        results.append(_localise(sfm, query, feats, descriptors, element_point, seed))
+    return Utility(
+        points=sfm.num_points,
+        observations=int(sfm.track_offsets[-1]),
+        descriptors=sfm.descriptors is not None,
+        reason=reason,
+        scale=scale,
+        extent=extent,
+        thresholds=thresholds(extent, scale),
+        results=tuple(results),
+        extract_seconds=float(np.mean(extract)) if extract else 0.0,
+    )
+
+
+# ------------------------------------------------------------------ every variant of a plan
+
+
+def variant_utilities(
+    sfm: SfmMap,
+    variants: Sequence,
+    image_ids: Sequence[int],
+    *,
+    scale: float | None,
+    queries: int | None,
+    seed: int,
+) -> list[Utility]:
+    """Utility of each variant (`plan.Variant`s of `sfm`) on the same queries.
+
+    Queries: the scored cameras `image_ids`, or a seeded sample of `queries` of the map's
+    registered photos. One descriptor source and one SIFT setting, from the unstripped map's
+    database, serve every variant, so each query photo is extracted once.
+    """
+    chosen = queries_from_map(sfm, None, seed)
+    if queries is None:
+        wanted = set(image_ids)
+        chosen = [q for q in chosen if q.image_id in wanted]
+    elif queries < len(chosen):
+        pick = np.random.default_rng(seed).choice(len(chosen), queries, replace=False)
+        chosen = [chosen[i] for i in sorted(pick)]
+    source = database_descriptors(sfm)
+    database = sfm.source.database if sfm.source is not None else None
+    settings = sift_settings_from_database(database) if database is not None else SiftSettings()
+    return [
+        evaluate_utility(v.sfm, chosen, source, scale=scale, seed=seed, sift=settings)
+        for v in variants
+    ]
