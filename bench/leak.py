@@ -39,7 +39,7 @@ from sfmaudit.leak import (  # noqa: E402
 from sfmaudit.plan import Gate, ScanOptions, build_plan  # noqa: E402
 from sfmaudit.reidentify import identify  # noqa: E402
 from sfmaudit.report import dominate, variant_record  # noqa: E402
-from sfmaudit.scan import iter_scan, load_view_photo  # noqa: E402
+from sfmaudit.scan import iter_scan, load_view_photo, reid_metrics  # noqa: E402
 from sfmaudit.scores import Target, score  # noqa: E402
 from sfmaudit.sfmmap import SfmMap, choose_track_elements, load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
@@ -185,8 +185,8 @@ def write_md(out: Path, scenes: list[dict], options: ScanOptions, seconds: float
             f"## {sc['scene']} ({sc['points3D']:,} points, {sc['images']} images)",
             "",
             "| variant | attack | cameras | SSIM | MAE | ref SSIM | ref MAE | leak [95 % CI] | "
-            "leak (MAE) | re-id top-1 (chance) | top-5 (chance) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "leak (MAE) | re-id top-1 (chance) | top-5 (chance) | re-id above chance |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in sc["variants"]:
             leak, reid = r["leak"], r["reid"] or {}
@@ -196,7 +196,8 @@ def write_md(out: Path, scenes: list[dict], options: ScanOptions, seconds: float
                 f"{_f(r['mae'])} | {_f(r['ref_ssim'])} | {_f(r['ref_mae'])} | {ci} | "
                 f"{_f((r['leak_mae'] or {}).get('mean'))} | "
                 f"{_pct(reid.get('top1'))} ({_pct(reid.get('chance_top1'))}) | "
-                f"{_pct(reid.get('top5'))} ({_pct(reid.get('chance_top5'))}) |"
+                f"{_pct(reid.get('top5'))} ({_pct(reid.get('chance_top5'))}) | "
+                f"{_f(reid.get('lift'), 2)} |"
             )
         bad = [m for m in sc["monotone"] if not m["ok"]]
         lines += [
@@ -220,8 +221,9 @@ def _controls_md(scenes: list[dict]) -> list[str]:
     lines = [
         "## Controls (every scene's cameras pooled)",
         "",
-        "| guess | cameras | SSIM | leak (mean, min–max) | re-id top-1 | top-5 | chance top-1 |",
-        "|---|---|---|---|---|---|---|",
+        "| guess | cameras | SSIM | leak (mean, min–max) | re-id top-1 | top-5 | chance top-1 | "
+        "re-id above chance |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for guess, cs in rows.items():
         leaks = [c["leak"] for c in cs]
@@ -229,10 +231,11 @@ def _controls_md(scenes: list[dict]) -> list[str]:
         top1 = _mean([r["hit_top1"] for r in reids]) if reids else None
         top5 = _mean([r["hit_top5"] for r in reids]) if reids else None
         chance = _mean([r["chance_top1"] for r in reids]) if reids else None
+        lift = _mean([reid_metrics(r)["reid"] for r in reids]) if reids else None
         lines.append(
             f"| {guess} | {len(cs)} | {_f(_mean([c['ssim'] for c in cs]))} | "
             f"{_f(_mean(leaks))} ({_f(min(leaks))}–{_f(max(leaks))}) | {_pct(top1)} | "
-            f"{_pct(top5)} | {_pct(chance)} |"
+            f"{_pct(top5)} | {_pct(chance)} | {_f(lift, 2)} |"
         )
     return [*lines, ""]
 
@@ -258,7 +261,7 @@ def main() -> None:
     start = time.perf_counter()
     scenes = []
     with open_source(str(EXAMPLE), progress=False) as source:
-        scenes.append(run_scene("room (bundled example)", load_map(source, args.seed), options))
+        scenes.append(run_scene("examples/room", load_map(source, args.seed), options))
     for name in [s for s in args.scenes.split(",") if s]:
         if (args.cache / name / "scene.npz").is_file():
             scenes.append(run_scene(name, cache_map(args.cache, name, args.seed), options))

@@ -231,7 +231,7 @@ def quality_row(
     results: list[tuple[str, CameraResult]],
 ) -> dict:
     """One row of Table 3 or 4: mean scores over the cameras, and each camera's."""
-    agg = aggregate([(r.view.name, r.scores) for _, r in results]) if results else None
+    agg = aggregate([(r.view.name, r.metrics()) for _, r in results]) if results else None
     mean = agg.values.get("mean", {}) if agg else {}
     return {
         "method": method,

@@ -309,8 +309,6 @@ def main() -> None:
         results[name] = time_views(sfm, views, args.size, args.repeats)
         text.append(report(name, sfm, results[name]))
         print(text[-1], flush=True)
-        del sfm
-    survey = None
     header = (
         f"# Render at {args.size}²: culled renderer vs the sort-all z-buffer\n\n"
         "`python bench/render.py` (PINHOLE 1024x768, centre crop; medians of "

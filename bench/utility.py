@@ -245,8 +245,25 @@ def _num(x: float | None, fmt: str) -> str:
     return "–" if x is None else format(x, fmt)
 
 
-def markdown(doc: dict) -> str:
-    """The results as the Markdown page bench/results/utility.md."""
+def leaks_from(path: Path) -> dict[tuple[str, str], dict]:
+    """(scene, variant label) -> leak block of bench/leak.py's JSON, when it has been run."""
+    if not path.is_file():
+        return {}
+    out = {}
+    for scene in json.loads(path.read_text()):
+        name = (
+            "examples/room"
+            if scene["scene"].startswith(("room", "examples/room"))
+            else scene["scene"]
+        )
+        for v in scene["variants"]:
+            out[(name, v["variant"])] = v["leak"]
+    return out
+
+
+def markdown(doc: dict, leaks: dict[tuple[str, str], dict] | None = None) -> str:
+    """The results as the Markdown page bench/results/utility.md (leak from bench/leak.py)."""
+    leaks = leaks or {}
     lines = [
         "# Localisation utility of stripped variants",
         "",
@@ -258,8 +275,9 @@ def markdown(doc: dict) -> str:
         "`pycolmap.estimate_and_refine_absolute_pose` (12 px), localised at ≥ "
         f"{u.MIN_INLIERS} inliers. Recall R1-R3 is over all queries tried; median errors are "
         "over the localised ones. s/query: leave-one-out + matching + pose for that variant; "
-        "SIFT s/query is paid once per photo (cached across variants). The leak column is left "
-        "to the lead: utility.json is keyed by scene and StripSpec label.",
+        "SIFT s/query is paid once per photo (cached across variants). Leak: the mean leak "
+        "score of the same variant from bench/leak.py (bench/results/leak.json, its own "
+        "cameras: up to 8 per scene at 256²), '–' where that bench did not run the scene.",
         "",
     ]
     for name, scene in doc["scenes"].items():
@@ -271,15 +289,17 @@ def markdown(doc: dict) -> str:
             f"{scene['extent']:.3g} map units"
             + (f" = {scene['extent'] * scene['scale']:.2f} m." if scene["scale"] else "."),
             "",
-            f"| variant | points | observations | SIFT | tried | localised | R1 | R2 | R3 | "
+            f"| variant | leak | points | observations | SIFT | tried | localised | R1 | R2 | R3 | "
             f"med. rot. (°) | med. transl. ({units}) | med. transl. (% extent) | s/query | "
             "SIFT s/query |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for label, v in scene["variants"].items():
             trans = v["median_translation_m"] if scene["scale"] else v["median_translation"]
+            leak = leaks.get((name, label))
             lines.append(
-                f"| {label} | {v['points']:,} | {v['observations']:,} | "
+                f"| {label} | {_num(leak['mean'] if leak else None, '.3f')} | "
+                f"{v['points']:,} | {v['observations']:,} | "
                 f"{'yes' if v['descriptors'] else 'no'} | {v['queries_tried']} | "
                 f"{v['queries_localised']} | "
                 + " | ".join(_pct(t["recall"]) for t in v["recall"])
@@ -342,7 +362,18 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=None, help="seeded sample per scene")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "utility.md")
+    ap.add_argument(
+        "--leak", type=Path, default=REPO / "bench" / "results" / "leak.json", help="leak column"
+    )
+    ap.add_argument(
+        "--from-json", action="store_true", help="only rewrite the .md from the .json (and leak)"
+    )
     args = ap.parse_args()
+    if args.from_json:
+        doc = json.loads(args.out.with_suffix(".json").read_text())
+        args.out.write_text(markdown(doc, leaks_from(args.leak)))
+        print(f"wrote {args.out}")
+        return
     names = (
         args.scenes
         if args.scenes is not None
@@ -367,7 +398,7 @@ def main() -> None:
         feats.descriptors, descriptors.lookup(ids, idxs), pool, args.seed
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(markdown(doc))
+    args.out.write_text(markdown(doc, leaks_from(args.leak)))
     args.out.with_suffix(".json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
     print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
 

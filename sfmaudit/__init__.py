@@ -7,6 +7,9 @@ import os
 # 64² view on a loaded 2-core machine. Nothing here needs multithreaded BLAS; onnxruntime and
 # torch have their own thread pools. An explicit setting by the user wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# onnxruntime writes its telemetry ($TMPDIR/.ses, ~/.cache/Microsoft/...) when it is imported,
+# wherever that happens (scan, train export): only this variable, set first, stops it.
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
 
 from pathlib import Path  # noqa: E402
 

@@ -78,8 +78,11 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     table = Table(title=f"SfM map {facts['source']}", show_header=False)
     table.add_column("what", style="bold")
     table.add_column("value")
+    table.add_row("model format", str(facts.get("model_format", "–")))
     table.add_row("points3D", f"{facts['points3D']:,}")
     table.add_row("registered images", str(facts["registered_images"]))
+    if facts.get("unusable_images"):
+        table.add_row("unusable images", f"[red]{facts['unusable_images']}[/] (see notes)")
     models = ", ".join(f"{n} × {m}" for m, n in facts["camera_models"].items())
     table.add_row("cameras", f"{facts['cameras']} ({models})")
     attrs = facts["attributes"]
@@ -90,6 +93,11 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     table.add_row(
         "track length", f"mean {t['mean']:.2f}, median {t['median']:g}, {t['min']}–{t['max']}"
     )
+    table.add_row("observations", f"{facts['observations']:,}")
+    if facts.get("mean_observations_per_image") is not None:
+        table.add_row("observations per image", f"{facts['mean_observations_per_image']:.1f}")
+    if facts.get("mean_reprojection_error") is not None:
+        table.add_row("mean reprojection error", f"{facts['mean_reprojection_error']:.3f} px")
     for what, path in facts["resolved"].items():
         table.add_row(f"{what} used", escape(path or "none found"))
     for note in facts["notes"]:

@@ -15,14 +15,21 @@ from .leak import bootstrap_ci
 # Per-camera metrics: the paper's scores, the leak scores (leak = SSIM-based, see leak.py) and
 # re-identification hits (1 when the reconstruction finds its photo in the top 1 / top 5).
 METRICS = ("ssim", "mae", "psnr")
-LEAK_METRICS = ("leak", "leak_mae", "reid_top1", "reid_top5")
+LEAK_METRICS = ("leak", "leak_mae", "reid", "reid_top1", "reid_top5")
 ALL_METRICS = METRICS + LEAK_METRICS
 # upper/lower: the bounds of the confidence interval of the mean over the sampled cameras.
 AGGREGATES = ("mean", "median", "worst", "upper", "lower")
 # Which direction means "more of the scene leaked": structure and signal up, error down.
 LEAK_HIGH = {"ssim": True, "psnr": True, "mae": False} | {m: True for m in LEAK_METRICS}
-# The default gate is on the leak, not on the photo; calibrated in bench/results/leak.md.
-DEFAULT_FAIL_ON = ("leak>0.2", "reid_top1>0.5")
+# The default gate is on the leak, not on the photo, calibrated in bench/results/leak.md
+# against controls on 40 real and synthetic cameras: a photo blurred by sigma 8 px (at 256 px,
+# the scene's layout and colours still recognisable) leaks 0.18 on average, sigma 16 (barely
+# recognisable) 0.12, the paper's recognisable reconstructions about 0.2 (SSIM .45 over
+# references near .3); depth-only reconstructions of every bench map stay under 0.03. A single
+# camera above 0.5 is a photo blurred by about 2 px. Re-identification above chance (`reid`,
+# 0 at chance, 1 always first): sigma-8 blur 0.34, sigma 4 0.71; depth-only maps up to 0.46
+# (statue, 9 photos), the bundled room unstripped 0.56.
+DEFAULT_FAIL_ON = ("leak>0.15", "worst_leak>0.5", "reid>0.5")
 _OPS: dict[str, Callable[[float, float], bool]] = {
     ">=": operator.ge,
     "<=": operator.le,
@@ -30,7 +37,7 @@ _OPS: dict[str, Callable[[float, float], bool]] = {
     "<": operator.lt,
 }
 _EXPR = re.compile(
-    r"^\s*(?:(mean|median|worst|upper)_)?(ssim|mae|psnr|leak_mae|leak|reid_top1|reid_top5)"
+    r"^\s*(?:(mean|median|worst|upper)_)?(ssim|mae|psnr|leak_mae|leak|reid_top1|reid_top5|reid)"
     r"\s*(>=|<=|>|<)\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*$",
     re.IGNORECASE,  # `SSIM>0.5` is how people write it
 )
@@ -51,7 +58,7 @@ class Threshold:
         match = _EXPR.match(text)
         if not match:
             raise ValueError(
-                f"bad threshold {text!r}: want e.g. leak>0.2, upper_leak>0.2, reid_top1>0.5, "
+                f"bad threshold {text!r}: want e.g. leak>0.15, upper_leak>0.15, reid>0.5, "
                 "ssim>0.5, worst_mae<0.1"
             )
         agg, metric, op, value = match.groups()

@@ -40,6 +40,7 @@ class ScanOptions:
     subsets: bool = True  # also attack with each subset of a variant's attributes
     frame: str = "full"  # "full": the whole image; "centre": the paper's central square
     reid: bool = True  # rank each reconstruction's photo among the map's photos
+    time_budget: float | None = None  # seconds: scan cameras in spread order until it is spent
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,7 @@ class ScanPlan:
     seed: int
     population: int  # registered cameras that could be scored: what the views sample
     gallery: Gallery | None = None  # the map's photos embedded, for re-identification
+    time_budget: float | None = None  # seconds for the camera scans
 
 
 def _attack(target: SfmMap, attrs, options: ScanOptions, cache: SessionCache) -> Attack:
@@ -170,7 +172,13 @@ def build_plan(
     cache = cache or SessionCache(options.threads)
     variants = tuple(variant(sfm, spec, options, cache) for spec in specs)
     views, notes = plan_views(
-        sfm, options.max_cameras, options.virtual, options.seed, options.size, options.frame
+        sfm,
+        options.max_cameras,
+        options.virtual,
+        options.seed,
+        options.size,
+        options.frame,
+        spread=options.time_budget is not None,
     )
     population = _population(sfm)
     gallery = None
@@ -187,4 +195,5 @@ def build_plan(
         options.seed,
         population,
         gallery,
+        options.time_budget,
     )

@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cascade import MANIFEST, default_models_dir, sha256_file
+from .cascade import MANIFEST, default_models_dir, ort_session, sha256_file
 from .errors import InputError
 from .scores import read_bgr
 from .sfmmap import SfmMap
@@ -96,22 +96,6 @@ def load_reid_entry(models_dir: Path | None = None) -> ReidEntry:
     return ReidEntry(folder / file, sha.lower(), size, dim, dict(raw))
 
 
-def session_for(path: Path, threads: int):
-    """An onnxruntime CPU session made like cascade.Network's: telemetry off, no arena."""
-    import onnxruntime as ort  # deferred: only scans that re-identify pay for the import
-
-    ort.disable_telemetry_events()
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = max(0, threads)
-    options.inter_op_num_threads = 1
-    options.enable_cpu_mem_arena = False
-    options.log_severity_level = 3
-    try:
-        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own unrelated exception types
-        raise InputError(path, f"onnxruntime cannot load the model: {e}") from None
-
-
 def preprocess(image: np.ndarray, size: int) -> np.ndarray:
     """(3, size, size) float32 in [0, 1]: short side scaled to `size`, centre square kept."""
     if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
@@ -142,7 +126,7 @@ class ReidNet:
             raise InputError(
                 path, f"sha256 mismatch: manifest says {self.entry.sha256}, file is {actual}"
             )
-        self.session = session_for(path, threads)
+        self.session = ort_session(path, threads)
         self.input = self.session.get_inputs()[0].name
         self.output = self.session.get_outputs()[0].name
         self._check_shapes()

@@ -243,18 +243,26 @@ def _spread(v: np.ndarray) -> np.ndarray:
 
 def _build_chunks(xyz: np.ndarray) -> _Chunks:
     """Runs of _CHUNK points along a Morton curve, so each run is a compact box."""
+    with np.errstate(over="ignore", invalid="ignore"):  # a span past 1e308 only orders badly
+        return _chunk_runs(xyz)
+
+
+def _chunk_runs(xyz: np.ndarray) -> _Chunks:
+    """_build_chunks without the floating-point error state."""
     finite = np.isfinite(xyz).all(axis=1)
     kept = np.flatnonzero(finite)
-    points = xyz[kept]
+    points = xyz[kept] if len(kept) else np.zeros((1, 3))
     lo = points.min(axis=0)
     span = np.maximum(points.max(axis=0) - lo, 1e-300)
     cells = ((points - lo) * ((2**21 - 1) / span)).astype(np.uint64)
     code = _spread(cells[:, 0]) | (_spread(cells[:, 1]) << np.uint64(1))
     code |= _spread(cells[:, 2]) << np.uint64(2)
     # Non-finite points can never be kept, but stay listed so nothing depends on that.
-    order = np.concatenate([kept[np.argsort(code)], np.flatnonzero(~finite)])
+    order = np.concatenate([kept[np.argsort(code[: len(kept)])], np.flatnonzero(~finite)])
     ordered = xyz[order]
     bounds = np.append(np.arange(0, len(kept), _CHUNK), len(kept))
+    if len(kept) == 0:
+        return _Chunks(order, ordered, bounds, np.zeros((0, 3)), np.zeros((0, 3)))
     lo_c = np.minimum.reduceat(ordered[: len(kept)], bounds[:-1], axis=0)
     hi_c = np.maximum.reduceat(ordered[: len(kept)], bounds[:-1], axis=0)
     return _Chunks(order, ordered, bounds, (lo_c + hi_c) / 2, (hi_c - lo_c) / 2)
@@ -277,8 +285,8 @@ def _chunks_of(xyz: np.ndarray) -> _Chunks | None:
 def _radially_monotone(camera: pycolmap.Camera, limit: float, rays: int = 32) -> bool:
     """Whether image points move away from the centre along every ray out to `limit`.
 
-    For radial models this is exactly injectivity on the disk; for tangential terms it is a
-    check with the margin below: the window bounds rest on it.
+    For radial models this is exactly injectivity on the disk (tangential terms are small next
+    to the padding in _normal_bounds): the window bounds rest on it.
     """
     angle = np.linspace(0, 2 * np.pi, rays, endpoint=False)
     radius = np.linspace(0, limit, 257)[1:]
@@ -293,28 +301,12 @@ def _radially_monotone(camera: pycolmap.Camera, limit: float, rays: int = 32) ->
     )
 
 
-@functools.lru_cache(maxsize=4096)
-def _normal_bounds(
-    model: int, width: int, height: int, params: tuple[float, ...], window: tuple[float, ...]
-) -> tuple[float, float, float, float] | None:
-    """(x_lo, x_hi, y_lo, y_hi) on the normalised plane holding every point project() keeps
-    inside the image `window` (u_lo, u_hi, v_lo, v_hi); None when no such box is safe to give."""
-    camera = pycolmap.Camera.create_from_model_id(
-        1, pycolmap.CameraModelId(model), 1.0, width, height
-    )
-    camera.params = params
-    folds = not camera.is_undistorted()
-    limit = math.inf
-    if folds:
-        # project() drops any point past this radius, so the box around the disk is exact.
-        limit = _max_normal_radius(camera) * (1 + _FOLD_TOL) * (1 + 1e-9)
-        if not math.isfinite(limit) or not _radially_monotone(camera, limit):
-            return None if not math.isfinite(limit) else (-limit, limit, -limit, limit)
-    disk = (-limit, limit, -limit, limit)
+def _border(window: tuple[float, ...]) -> np.ndarray:
+    """(4 * _BORDER_SAMPLES, 2) pixels around the image rectangle (u_lo, u_hi, v_lo, v_hi)."""
     u_lo, u_hi, v_lo, v_hi = window
     t = np.linspace(0, 1, _BORDER_SAMPLES)
     u, v = u_lo + t * (u_hi - u_lo), v_lo + t * (v_hi - v_lo)
-    border = np.concatenate(
+    return np.concatenate(
         [
             np.column_stack([u, np.full_like(u, v_lo)]),
             np.column_stack([np.full_like(v, u_hi), v]),
@@ -322,11 +314,41 @@ def _normal_bounds(
             np.column_stack([np.full_like(v, u_lo), v[::-1]]),
         ]
     )
+
+
+@functools.lru_cache(maxsize=4096)
+def _normal_bounds(
+    model: int, width: int, height: int, params: tuple[float, ...], window: tuple[float, ...]
+) -> tuple[float, float, float, float] | None:
+    """Normalised-plane box (x_lo, x_hi, y_lo, y_hi) of all points project() keeps in `window`.
+
+    None when no box is safe (then only the plane z = 0 culls). `window` is (u_lo, u_hi, v_lo,
+    v_hi) in image pixels.
+    """
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId(model), 1.0, width, height
+    )
+    camera.params = params
+    limit = math.inf
+    if not camera.is_undistorted():
+        # project() drops every point past this radius, so the square around it always holds.
+        limit = _max_normal_radius(camera) * (1 + _FOLD_TOL) * (1 + 1e-9)
+        if not math.isfinite(limit):
+            return None
+    disk = (-limit, limit, -limit, limit)
+    fallback = None if math.isinf(limit) else disk
+    if math.isfinite(limit) and not _radially_monotone(camera, limit):
+        return fallback
+    border = _border(window)
     plane = camera.cam_from_img(border)
     back = camera.img_from_cam(np.column_stack([plane, np.ones(len(plane))]))
-    if not (np.isfinite(plane).all() and np.abs(back - border).max() <= _ROUND_TRIP_PX):
-        return None if not folds else disk  # the border leaves the model's image circle
-    # With the mapping one-to-one, the window's rays lie inside its traced-back border; pad by
+    if not (
+        np.isfinite(plane).all()
+        and np.abs(back - border).max() <= _ROUND_TRIP_PX
+        and np.hypot(plane[:, 0], plane[:, 1]).max() <= limit
+    ):
+        return fallback  # the border leaves the model's image circle or the fold-free disk
+    # The mapping being one-to-one, the window's rays lie inside its traced-back border; pad by
     # the largest gap between border samples, which the curve between them cannot leave by more.
     pad = np.linalg.norm(np.diff(plane, axis=0), axis=1).max() + 1e-6 * (1 + np.abs(plane).max())
     lo, hi = plane.min(axis=0) - pad, plane.max(axis=0) + pad
@@ -364,7 +386,7 @@ def _candidates(chunks: _Chunks, planes: np.ndarray) -> np.ndarray | None:
     reach = chunks.half @ np.abs(normals).T
     # Slack for the rounding of this test itself, far below any point's distance to a plane.
     slack = 1e-9 * (np.abs(chunks.centre) @ np.abs(normals).T + np.abs(offsets) + reach)
-    visible = (dist + reach + slack >= 0).all(axis=1)
+    visible = ~(dist + reach + slack < 0).any(axis=1)  # a NaN (overflow) never culls
     if visible.all():
         return None
     ids = np.flatnonzero(visible)

@@ -207,6 +207,7 @@ def leak_block(agg: Aggregate, results: list[CameraResult]) -> dict:
             "chance_top1": float(np.mean([r["chance_top1"] for r in ranked])),
             "chance_top5": float(np.mean([r["chance_top5"] for r in ranked])),
             "gallery": ranked[0]["gallery"],
+            "lift": finite(agg.value("mean", "reid")),  # top-1 above chance: 0 chance, 1 always
         }
     return {
         "definition": "leak = (ssim - ssim_ref) / (1 - ssim_ref), best over allowed attacks",
@@ -333,7 +334,13 @@ def summarise(
     release's file sizes), shown beside the leak; `require_recall` ranks only the variants
     that keep at least that recall.
     """
-    head = header(command, plan.size, plan.seed, map_facts(plan.sfm), list(plan.notes))
+    notes = list(plan.notes)
+    if len(results[0]) < len(plan.views):
+        notes.append(
+            f"time budget of {plan.time_budget:g} s spent: {len(results[0])} of "
+            f"{len(plan.views)} viewpoints scanned, in an order spread over the map"
+        )
+    head = header(command, plan.size, plan.seed, map_facts(plan.sfm), notes)
     thresholds = plan.gate.thresholds
     dominate(plan.variants, results)
     records = [

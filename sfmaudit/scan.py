@@ -5,6 +5,7 @@ Nothing here prints or writes files; the CLI drives it and `report` writes what 
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -64,10 +65,7 @@ class CameraResult:
         if self.leak is not None:
             out |= {"leak": self.leak.ssim, "leak_mae": self.leak.mae}
         if self.reid is not None:
-            out |= {
-                "reid_top1": float(self.reid["hit_top1"]),
-                "reid_top5": float(self.reid["hit_top5"]),
-            }
+            out |= reid_metrics(self.reid)
         return out
 
     def to_dict(self, thresholds: tuple[Threshold, ...]) -> dict:
@@ -89,6 +87,19 @@ class CameraResult:
             "gate_failures": camera_failures(self.metrics(), thresholds),
             "timing_s": {k: round(v, 6) for k, v in self.timings.items()},
         }
+
+
+def reid_metrics(reid: dict) -> dict[str, float]:
+    """Gate values of one camera's re-identification: hits, and the top-1 hit above chance.
+
+    `reid` is the hit rescaled like the leak score: 1 when re-identified, -c/(1-c) when not
+    (c: this camera's chance), so its mean over cameras is 0 at chance and 1 when every
+    reconstruction finds its photo first.
+    """
+    chance = reid["chance_top1"]
+    hit = float(reid["hit_top1"])
+    lift = (hit - chance) / (1 - chance) if chance < 1 else 0.0
+    return {"reid": lift, "reid_top1": hit, "reid_top5": float(reid["hit_top5"])}
 
 
 def _scores_dict(scores: Scores | None) -> dict | None:
@@ -284,35 +295,87 @@ def points_thumb(fm: FeatureMap, keep: np.ndarray, size: int) -> np.ndarray:
 # ---------------------------------------------------------------- many cameras, many variants
 
 
+def scan_one_view(
+    plan: ScanPlan,
+    view: View,
+    thumb: int = THUMB,
+    progress: Callable[[str], None] | None = None,
+) -> list[CameraResult]:
+    """Every variant's result at one view (the photo read once, reconstructions shared)."""
+    photo, note, photo_s = load_view_photo(view, plan.size)
+    memo: Memo = {}  # variants holding the same points share their reconstructions
+    out = []
+    for variant in plan.variants:
+        result = scan_view(
+            variant.sfm,
+            view,
+            variant.attacks,
+            plan.size,
+            photo,
+            note,
+            thumb,
+            progress,
+            colour=variant.colour,
+            memo=memo,
+            points_key=variant.points_key,
+        )
+        if photo_s:
+            result.timings["photo_s"] = photo_s
+        if plan.gallery is not None and result.scores is not None and view.image_id is not None:
+            start = time.perf_counter()
+            embedding = plan.gallery.net.embed([result.image])[0]
+            result.reid = identify(plan.gallery, plan.sfm, view.image_id, embedding)
+            result.timings["reid_s"] = time.perf_counter() - start
+        result.image = None  # 200 cameras of full-size images need not stay in memory
+        out.append(result)
+    return out
+
+
+_WORKER_PLAN: ScanPlan | None = None  # the plan a forked worker inherited
+
+
+def _worker(index: int) -> list[CameraResult]:
+    """One view in a worker process; the view itself stays behind (the parent has it)."""
+    assert _WORKER_PLAN is not None
+    results = scan_one_view(_WORKER_PLAN, _WORKER_PLAN.views[index])
+    for r in results:
+        r.view = None  # pycolmap cameras need not cross the pipe
+    return results
+
+
 def iter_scan(
     plan: ScanPlan,
     thumb: int = THUMB,
     progress: Callable[[str], None] | None = None,
+    jobs: int = 1,
 ) -> Iterator[tuple[int, CameraResult]]:
-    """(variant index, result) for every view and variant; each photo is read once per view."""
-    for view in plan.views:
-        photo, note, photo_s = load_view_photo(view, plan.size)
-        memo: Memo = {}  # variants holding the same points share their reconstructions
-        for i, variant in enumerate(plan.variants):
-            result = scan_view(
-                variant.sfm,
-                view,
-                variant.attacks,
-                plan.size,
-                photo,
-                note,
-                thumb,
-                progress,
-                colour=variant.colour,
-                memo=memo,
-                points_key=variant.points_key,
-            )
-            if photo_s:
-                result.timings["photo_s"] = photo_s
-            if plan.gallery is not None and result.scores is not None and view.image_id is not None:
-                start = time.perf_counter()
-                embedding = plan.gallery.net.embed([result.image])[0]
-                result.reid = identify(plan.gallery, plan.sfm, view.image_id, embedding)
-                result.timings["reid_s"] = time.perf_counter() - start
-            result.image = None  # 200 cameras of full-size images need not stay in memory
-            yield i, result
+    """(variant index, result) for every view and variant, in view order.
+
+    With `jobs` > 1 the views run in forked worker processes that inherit the plan (map,
+    sessions, gallery); results are the same as with one job, apart from timings. The plan's
+    onnxruntime sessions must then use one thread each (`ScanOptions.threads=1`): a forked
+    process has no copy of a session's thread pool.
+    """
+    step = progress or (lambda stage: None)
+    # A time budget stops before a view is started once it is spent (views in spread order).
+    deadline = None if plan.time_budget is None else time.monotonic() + plan.time_budget
+    if jobs <= 1 or len(plan.views) <= 1:
+        for view in plan.views:
+            if deadline is not None and time.monotonic() > deadline:
+                return
+            yield from enumerate(scan_one_view(plan, view, thumb, progress))
+        return
+    global _WORKER_PLAN
+    _WORKER_PLAN = plan
+    try:
+        with multiprocessing.get_context("fork").Pool(jobs) as pool:
+            for index, results in enumerate(pool.imap(_worker, range(len(plan.views)))):
+                for i, result in enumerate(results):
+                    result.view = plan.views[index]
+                    for stage in ("render", "inference", "scoring"):
+                        step(stage)
+                    yield i, result
+                if deadline is not None and time.monotonic() > deadline:
+                    return  # leaving the pool terminates the views still running
+    finally:
+        _WORKER_PLAN = None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shlex
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -38,13 +39,17 @@ from .viewpoints import DEFAULT_VIRTUAL
 EXIT_UNSCORED = 2  # nothing could be measured: the gate cannot pass what it did not see
 
 FAIL_ON_HELP = (
-    "Leak threshold: [mean_|median_|worst_](ssim|mae|psnr)(>|>=|<|<=)NUMBER over the scored "
-    "cameras; bare means mean, worst means the most leaking camera (highest SSIM/PSNR, lowest "
-    "MAE). Repeat or comma-separate: any one that holds is a leak (exit 1). Default: "
-    f"{' and '.join(DEFAULT_FAIL_ON)}. Why: the paper's best learned reconstructions (z+D+C, "
-    "MegaDepth) average SSIM about 0.45 and are recognisable scenes, so a mean above 0.5 leaks "
-    "at least that much (the margin spares flat, textureless photos that even a grey guess "
-    "matches moderately); a single view above 0.7 is close to a photograph of the place."
+    "Leak threshold: [mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER over the scored "
+    "cameras, METRIC one of leak, leak_mae, reid, reid_top1, reid_top5, ssim, mae, psnr; bare "
+    "means mean, worst the most leaking camera, upper the upper bound of the mean's 95 % "
+    "interval (for sampled cameras). leak: the share of the gap between the best "
+    "no-information guess (flat grey or mean colour) and the photo that the attack closes "
+    "(0: nothing of the appearance, 1: the photo). reid: how often a reconstruction finds its "
+    "own photo first among the map's photos, above chance (0: chance, 1: always). Repeat or "
+    f"comma-separate: any one that holds is a leak (exit 1). Default: {','.join(DEFAULT_FAIL_ON)}"
+    ". Why (bench/results/leak.md): a photo blurred by 8 px at 256 px, layout and colours still "
+    "recognisable, leaks 0.18 and by 16 px 0.12; depth-only reconstructions stay under 0.03 "
+    "and 0.46 re-identification; one camera above 0.5 is a photo blurred by 2 px."
 )
 
 
@@ -60,6 +65,22 @@ class RecordingCommand(click.Command):
 def _command_line(ctx: click.Context) -> str:
     """The command as typed (shell-quoted)."""
     return shlex.join(["sfmaudit", ctx.info_name or "scan", *ctx.meta.get("sfmaudit.argv", [])])
+
+
+def _duration(ctx: click.Context, param: click.Parameter, value: str | None) -> float | None:
+    """Seconds of `90`, `90s`, `10m` or `1.5h`."""
+    if value is None:
+        return None
+    units = {"s": 1, "m": 60, "h": 3600}
+    text = value.strip().lower()
+    number, unit = (text[:-1], units[text[-1]]) if text[-1:] in units else (text, 1)
+    try:
+        seconds = float(number) * unit
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not a duration like 90s, 10m or 1h") from None
+    if not seconds > 0:
+        raise click.BadParameter(f"{value!r}: the budget must be positive")
+    return seconds
 
 
 def _check_size(ctx: click.Context, param: click.Parameter, value: int) -> int:
@@ -148,7 +169,15 @@ def _options(*, attrs: bool) -> Callable:
                 type=click.IntRange(min=0),
                 default=0,
                 show_default=True,
-                help="onnxruntime intra-op threads (0: one per core).",
+                help="onnxruntime intra-op threads with --jobs 1 (0: one per core).",
+            ),
+            click.option(
+                "--jobs",
+                "-j",
+                type=click.IntRange(min=1),
+                default=None,
+                help="Worker processes, one camera each at a time, one onnxruntime thread "
+                "each; results identical to --jobs 1 [default: one per core].",
             ),
             click.option(
                 "--size",
@@ -163,6 +192,15 @@ def _options(*, attrs: bool) -> Callable:
                 type=click.IntRange(min=1),
                 default=None,
                 help="Attack only N registered cameras, spread over the map (seeded).",
+            ),
+            click.option(
+                "--time-budget",
+                callback=_duration,
+                default=None,
+                metavar="DURATION",
+                help="Scan cameras in an order spread over the map until this is spent "
+                "(90s, 10m, 1h); the report says how many were scanned, and the interval of "
+                "the mean leak says how sure that is.",
             ),
             click.option(
                 "--virtual",
@@ -460,6 +498,11 @@ def _gate(values: tuple[str, ...]) -> Gate:
         raise click.BadParameter(str(e), param_hint="'--fail-on'") from None
 
 
+def _jobs(opts: dict) -> int:
+    """Worker processes: --jobs, or one per core."""
+    return opts.get("jobs") or os.cpu_count() or 1
+
+
 def _scan_options(opts: dict) -> ScanOptions:
     """The typed options of scan and compare."""
     return ScanOptions(
@@ -471,12 +514,13 @@ def _scan_options(opts: dict) -> ScanOptions:
         visibility=opts["visibility"],
         visib_threshold=opts["visib_threshold"],
         refine=not opts["no_refine"],
-        threads=opts["threads"],
+        threads=1 if _jobs(opts) > 1 else opts["threads"],
         attrs=opts.get("attrs"),
         fail_on=tuple(opts["fail_on"]),
         subsets=opts["subsets"],
         frame=opts["frame"],
         reid=opts["reid"],
+        time_budget=opts["time_budget"],
     )
 
 
@@ -498,16 +542,19 @@ def _plan(sfm: SfmMap, specs: list[StripSpec | None], options: ScanOptions, gate
 
 
 def _run(
-    ui: Ui, folder: ReportFolder, plan: ScanPlan
+    ui: Ui, folder: ReportFolder, plan: ScanPlan, jobs: int = 1
 ) -> tuple[list[list[CameraResult]], list[list[dict[str, str]]]]:
     """Attack every view of every variant, writing thumbnails as they come."""
     results: list[list[CameraResult]] = [[] for _ in plan.variants]
     thumbs: list[list[dict[str, str]]] = [[] for _ in plan.variants]
     with ui.stages(len(plan.views) * len(plan.variants)) as advance:
-        for i, result in iter_scan(plan, progress=advance):
+        for i, result in iter_scan(plan, progress=advance, jobs=jobs):
             thumbs[i].append(write_thumbs(folder, i, result))
             result.thumbs = {}  # on disk now; 200 cameras of arrays need not stay in memory
             results[i].append(result)
+    done = len(results[0])
+    if done < len(plan.views):
+        ui.note(f"time budget spent: {done} of {len(plan.views)} viewpoints scanned")
     return results, thumbs
 
 
@@ -549,7 +596,7 @@ def _execute(
                 ui.fallback(v)
         for text in plan.notes:
             ui.note(text)
-        results, thumbs = _run(ui, folder, plan)
+        results, thumbs = _run(ui, folder, plan, _jobs(opts))
         utilities = _utilities(ui, plan, opts) if compare else None
         summary = summarise(
             plan,
@@ -631,13 +678,15 @@ def _strip_spec(items: tuple[str, ...], keep: float, seed: int) -> StripSpec | N
 def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     """Attack MAP at every registered camera and report how much of the scene leaks.
 
-    Renders the points each camera sees, runs the attack (the ONNX VisibNet -> CoarseNet ->
-    RefineNet cascade from the models manifest, or colour interpolation when none is
-    installed), scores it against the camera's photo (MAE, SSIM, PSNR) and applies the
-    --fail-on gate. Writes OUT/report.html, summary.json and junit.xml.
+    Renders the points each camera sees (the whole frame), runs every attack its attributes
+    allow (the ONNX cascade from the models manifest on them and on each subset, and colour
+    interpolation), scores the best against the camera's photo and against no-information
+    guesses (the leak score; SSIM, MAE, PSNR), ranks the photo among the map's photos
+    (re-identification) and applies the --fail-on gate. Writes OUT/report.html, summary.json
+    and junit.xml.
 
     Exit status: 0 no threshold crossed; 1 leak over a threshold; 2 usage or input error,
-    including a map with no photo to score against (the report is still written).
+    including a map none of whose cameras could be scored (the report is still written).
     """
     spec = _strip_spec(opts["strip_items"], opts["keep"], opts["seed"])
     ui, summary = _execute(ctx, map_spec, opts, [spec], compare=False)
@@ -733,8 +782,10 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
     The unstripped map is the baseline. Each --strip value is one variant (comma-separated
     items are stripped together) and so is each --keep value: `--strip color --strip sift
     --strip color,sift --keep 0.2` compares five maps. Every variant is attacked with the
-    model of its own attributes, at the same viewpoints and seed, and ranked by how much
-    mean SSIM it removes. The --fail-on gate gives each variant a verdict.
+    model of its own attributes (and their subsets), at the same viewpoints and seed, and
+    ranked by how much mean leak it removes; held-out photos are localised against each to
+    show what it still does (--no-utility skips it). The --fail-on gate gives each variant a
+    verdict.
 
     Exit status: 0 done; 2 usage or input error, including a map with no photo to score
     against (the report is still written).

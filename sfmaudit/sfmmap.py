@@ -119,8 +119,8 @@ def _name(raw: bytes) -> tuple[str, str | None]:
         problem = "empty name"
     elif len(raw) > MAX_NAME_BYTES:
         problem = f"name of {len(raw)} bytes"
-    elif not name.isprintable():
-        problem = "name holds control characters"
+    elif "\0" in name:
+        problem = "name holds a NUL byte"
     elif name.startswith(("/", "\\")) or ".." in parts or name[1:3] in (":/", ":\\"):
         problem = "name leaves the photo folder"
     else:
@@ -173,26 +173,37 @@ def _images(model: ColmapModel) -> dict[int, MapImage]:
 
 
 def _descriptors(
-    path: Path, points: PointArrays, names: dict[int, str], seed: int
+    path: Path,
+    points: PointArrays,
+    names: dict[int, str],
+    seed: int,
+    unusable: frozenset[int] = frozenset(),
 ) -> tuple[np.ndarray | None, str | None]:
-    """One SIFT descriptor per point from the database, or None with a note saying why."""
+    """One SIFT descriptor per point from the database, or None with a note saying why.
+
+    An image in `unusable` (a bad name, say) that the database lacks costs only its own
+    observations: points take their descriptor from another element of their track.
+    """
     by_name = db.read_images(path)
-    for name in names.values():
-        if name not in by_name:
-            raise InputError(path, f"image '{name}' of the model is not in the database")
-    to_db = {i: by_name[n].image_id for i, n in names.items()}
+    missing = {i for i, n in names.items() if n not in by_name}
+    for image_id in sorted(missing - unusable):
+        raise InputError(path, f"image '{names[image_id]}' of the model is not in the database")
+    to_db = {i: by_name[n].image_id for i, n in names.items() if i not in missing}
     counts = db.read_descriptor_counts(path, set(to_db.values()))  # checks every blob's size
     if not counts:
         return None, f"database {path.name} holds no SIFT descriptors"
-    chosen = choose_track_elements(points.track_offsets, seed)
+    chosen = _avoid(points, choose_track_elements(points.track_offsets, seed), missing)
     rows = np.flatnonzero(np.diff(points.track_offsets) > 0)
     image_ids = points.track_image_ids[chosen[rows]]
     kp_idxs = points.track_point2D_idxs[chosen[rows]]
     # Points grouped by the image their chosen element is in: each image's blob is read once.
-    order = np.argsort(image_ids, kind="stable")
-    ids, starts = np.unique(image_ids[order], return_index=True)
-    split = np.split(order, starts[1:]) if len(ids) else []
-    groups = dict(zip(ids.tolist(), split, strict=True))
+    order = np.argsort(image_ids)
+    ordered = image_ids[order]
+    starts = np.flatnonzero(np.diff(ordered, prepend=-1))  # ids are >= 0: the first one starts
+    split = np.split(order, starts[1:]) if len(order) else []
+    groups = dict(zip(ordered[starts].tolist(), split, strict=True))
+    for image_id in missing:  # seen by no other image: no descriptor to give (zeros)
+        groups.pop(image_id, None)
     for image_id, group in groups.items():
         if image_id not in to_db:
             raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
@@ -214,6 +225,19 @@ def _descriptors(
     return out, None
 
 
+def _avoid(points: PointArrays, chosen: np.ndarray, images: set[int]) -> np.ndarray:
+    """`chosen` track elements, with those in `images` moved to the track's first other one."""
+    if not images:
+        return chosen
+    bad = np.isin(points.track_image_ids, list(images))
+    for point in np.flatnonzero(bad[chosen]):  # rare: only tracks through an unusable image
+        lo, hi = points.track_offsets[point], points.track_offsets[point + 1]
+        others = np.flatnonzero(~bad[lo:hi])
+        if len(others):
+            chosen[point] = lo + others[0]
+    return chosen
+
+
 def load_map(source: MapSource, seed: int = 0) -> SfmMap:
     """Read the model (each file once) and, read-only, its database into an SfmMap."""
     model = read_model(source.model_dir, source.model_format)
@@ -230,7 +254,8 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
         notes.append("no database.db: the map has no descriptors")
     else:
         names = {i: im.name for i, im in images.items()}
-        descriptors, note = _descriptors(source.database, points, names, seed)
+        unusable = frozenset(i for i, im in images.items() if im.problem)
+        descriptors, note = _descriptors(source.database, points, names, seed, unusable)
         notes += [note] if note else []
     rgb = points.rgb if _has_colour(points.rgb) else None
     if rgb is None:

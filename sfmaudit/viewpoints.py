@@ -63,16 +63,25 @@ def camera_centres(poses: list[np.ndarray]) -> np.ndarray:
 
 def farthest_point_sample(points: np.ndarray, count: int, seed: int) -> np.ndarray:
     """Sorted indices of `count` points spread out greedily from a seeded first choice."""
+    if count >= len(points):
+        return np.arange(len(points))
+    return np.sort(spread_order(points, seed)[:count])
+
+
+def spread_order(points: np.ndarray, seed: int) -> np.ndarray:
+    """All indices in farthest-point order from a seeded first: every prefix is spread out."""
     n = len(points)
-    if count >= n:
-        return np.arange(n)
+    if n == 0:
+        return np.zeros(0, np.int64)
     chosen = [int(np.random.default_rng(seed).integers(n))]
     dist = np.linalg.norm(points - points[chosen[0]], axis=1)
-    for _ in range(count - 1):
+    dist[chosen[0]] = -1
+    for _ in range(n - 1):
         nxt = int(np.argmax(dist))
         chosen.append(nxt)
         dist = np.minimum(dist, np.linalg.norm(points - points[nxt], axis=1))
-    return np.sort(np.array(chosen))
+        dist[nxt] = -1  # chosen: never again (duplicates of a camera would tie at 0)
+    return np.array(chosen, np.int64)
 
 
 def _main_camera(sfm: SfmMap, size: int) -> pycolmap.Camera:
@@ -212,8 +221,12 @@ def plan_views(
     seed: int,
     size: int,
     frame: str = "centre",
+    spread: bool = False,
 ) -> tuple[list[View], list[str]]:
     """Registered views (all, or `max_cameras` spread out) plus virtual ones where needed.
+
+    With `spread`, registered views come in farthest-point order of their centres, so that a
+    scan cut short (a time budget) has covered the map evenly at every point.
 
     Images that cannot be attacked (a degenerate camera, a bad name: `MapImage.problem`) are
     kept as views that are never rendered, so the report says why each one was not scored.
@@ -227,6 +240,9 @@ def plan_views(
         centres = camera_centres([im.cam_from_world for im in posed])
         posed = [posed[i] for i in farthest_point_sample(centres, max_cameras, seed)]
         notes.append(f"{len(posed)} of {len(images)} cameras, spread over the map (seed {seed})")
+    if spread and posed:
+        order = spread_order(camera_centres([im.cam_from_world for im in posed]), seed)
+        posed = [posed[i] for i in order]
     unposed = len(images) - sum(im.cam_from_world is not None for im in images)
     views = []
     for im in posed:

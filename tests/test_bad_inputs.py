@@ -101,7 +101,8 @@ def test_bad_input_exits_2_with_one_line_naming_the_file(tmp_path, breakage, com
     root = make_map(tmp_path / "project")
     named = breakage(root)
     before = tree_hash(root)
-    args = [command, str(root)] + ([str(tmp_path / "out")] if command == "strip" else [])
+    args = [command, str(root)]
+    args += [str(tmp_path / "out"), "--strip", "color"] if command == "strip" else []
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 2, result.output
     lines = result.stderr.strip().splitlines()

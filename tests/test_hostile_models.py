@@ -333,7 +333,6 @@ HOSTILE_NAMES = {
     b"\xff\xfe photo.jpg": "not valid UTF-8",
     "../../../etc/passwd": "leaves the photo folder",
     "/etc/passwd": "leaves the photo folder",
-    "two\nlines.jpg": "control characters",
     "": "empty name",
 }
 
@@ -355,6 +354,16 @@ def test_hostile_names_cost_only_their_image(root):
         image = sfm.images[int(image_id)]
         assert want in image.problem and sfm.photo_path(image) is None
     assert sfm.images[int(images.image_ids[1])].name == "\ufffd\ufffd photo.jpg"
+
+
+def test_a_name_with_control_characters_is_a_legal_file_name_and_is_attacked(root):
+    images = read_images_bin(root / "sparse/0/images.bin")
+    _edit_images(root, names=[b"two\nlines \x1b[31m.jpg", *images.names[1:]])
+    with open_source(str(root), None, None) as source:
+        sfm = load_map(source)
+    assert sfm.images[int(images.image_ids[0])].problem is None
+    plain = _info(root)  # printed escaped: a name must not steer the terminal
+    assert plain.exit_code == 0 and "\x1b" not in plain.output
 
 
 def test_a_map_with_no_usable_image_still_loads(root):
@@ -465,3 +474,13 @@ def test_train_commands_without_torch_exit_2_with_one_line(tmp_path, monkeypatch
     result = CliRunner().invoke(main, ["train", *[a.format(d=tmp_path) for a in args]])
     line = _assert_one_line_error(result, "torch")
     assert f"sfmaudit train {args[0]}" in line and "pip install" in line
+
+
+def test_a_bad_name_missing_from_the_database_costs_only_that_image(tmp_path):
+    root = make_map(tmp_path / "db", num_points=300, photos=True)
+    images = read_images_bin(root / "sparse/0/images.bin")
+    _edit_images(root, names=[b"\xff\xfe bad.jpg", *images.names[1:]])
+    with open_source(str(root), None, None) as source:
+        sfm = load_map(source)
+    assert sfm.descriptors is not None
+    assert sfm.images[int(images.image_ids[0])].problem == "name is not valid UTF-8"

@@ -13,10 +13,11 @@ import types
 import numpy as np
 import pycolmap
 import pytest
-from conftest import EXAMPLE
+from conftest import EXAMPLE, make_map
 
 from sfmaudit import database as db
 from sfmaudit import render as rendering
+from sfmaudit.errors import InputError
 from sfmaudit.render import Crop, project, render
 from sfmaudit.sfmmap import SfmMap, _descriptors, choose_track_elements, load_map
 
@@ -302,3 +303,28 @@ def test_loader_holds_one_image_table_at_a_time(tmp_path):
     np.testing.assert_array_equal(out, expected)
     # All tables: 20 MB. One table is 0.5 MB; the output and the grouping need well under 1 MB.
     assert peak < 4 * tables[0].nbytes, peak
+
+
+@pytest.mark.parametrize(
+    "sql, message",
+    [
+        ("UPDATE descriptors SET cols = 64 WHERE image_id = 2", "are not uint8 SIFT: "),
+        ("DELETE FROM descriptors WHERE image_id = 2", "no descriptors for image '"),
+        ("UPDATE descriptors SET rows = 3, data = substr(data, 1, 384)", "references keypoint"),
+    ],
+)
+def test_streamed_loader_keeps_the_old_errors(tmp_path, sql, message):
+    root = make_map(tmp_path / "m")
+    conn = sqlite3.connect(root / "database.db")
+    conn.execute(sql)
+    conn.commit()
+    conn.close()
+    source = types.SimpleNamespace(
+        origin=str(root),
+        model_dir=root / "sparse" / "0",
+        model_format="bin",
+        database=root / "database.db",
+        images_dir=None,
+    )
+    with pytest.raises(InputError, match=message):
+        load_map(source)

@@ -144,11 +144,13 @@ def manifest_entry(cfg: FitConfig, state: dict, variant: str, path: Path, diff: 
 def write_manifest(models_dir: Path, entries: list[dict]) -> Path:
     """Merge `entries` into models_dir/manifest.json, replacing any same (net, variant)."""
     path = models_dir / "manifest.json"
-    old = json.loads(path.read_text())["models"] if path.is_file() else []
+    current = json.loads(path.read_text()) if path.is_file() else {}
+    old = current.get("models", [])
     keys = {(e["net"], e["variant"]) for e in entries}
     models = [e for e in old if (e["net"], e["variant"]) not in keys] + entries
     models.sort(key=lambda e: (("visib", "coarse", "refine").index(e["net"]), e["variant"]))
-    doc = MANIFEST_HEAD | {"models": models}
+    # Other top-level entries (the re-identification net's "reid") are kept as they are.
+    doc = current | MANIFEST_HEAD | {"models": models}
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(path)

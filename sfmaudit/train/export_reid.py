@@ -39,7 +39,8 @@ import torch.nn.functional as F
 from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
-from ..reid import REID_KEY, preprocess, reid_rank, session_for
+from ..cascade import ort_session
+from ..reid import REID_KEY, preprocess, reid_rank
 from ..scores import read_bgr
 from .losses import load_efficientnet_lite0
 
@@ -194,7 +195,7 @@ def torch_embed(module: Embedder, images: list[np.ndarray]) -> np.ndarray:
 
 def onnx_embed(path: Path, images: list[np.ndarray], batch: int = 8) -> np.ndarray:
     """(N, DIM) onnxruntime embeddings of the same images, one thread."""
-    session = session_for(path, 1)
+    session = ort_session(path, 1)
     x = np.stack([im.transpose(2, 0, 1) for im in images]).astype(np.float32)
     return np.concatenate(
         [session.run(None, {"image": x[i : i + batch]})[0] for i in range(0, len(x), batch)]
@@ -203,7 +204,7 @@ def onnx_embed(path: Path, images: list[np.ndarray], batch: int = 8) -> np.ndarr
 
 def embed_seconds(path: Path, images: list[np.ndarray], repeats: int = 3) -> float:
     """Best-of-`repeats` seconds per image, one thread, batches of one (as a scan embeds)."""
-    session = session_for(path, 1)
+    session = ort_session(path, 1)
     x = np.stack([im.transpose(2, 0, 1) for im in images]).astype(np.float32)
     session.run(None, {"image": x[:1]})  # warm-up: the first run allocates
     best = np.inf

@@ -1,0 +1,308 @@
+"""How `sfmaudit info` and the renderer scale: load time, peak memory, render time per camera.
+
+Builds the survey scene of bench/render.py as real COLMAP projects (binary model written with
+NumPy, a COLMAP 4.x database.db with keypoints and SIFT descriptors for every keypoint, small
+JPEG photos), cached under bench/out/scale/, then for each map:
+
+* `sfmaudit info MAP` as a fresh subprocess: wall time and peak RSS (median of --runs);
+* inside one process: the load split into model read and descriptor gather;
+* render() per camera at 512² against the sort-all baseline, on the loaded map.
+
+    python bench/scale.py [--maps 100000x100 100000x1000 1000000x1000] [--runs 3] [--views 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the CLI does, before numpy loads
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+sys.path.insert(0, str(REPO))
+
+import render as render_bench  # noqa: E402  (bench/render.py)
+
+OUT = REPO / "bench" / "out" / "scale"
+RESULTS = REPO / "bench" / "results" / "scale"
+EXTRA_KEYPOINTS = 0.25  # untriangulated keypoints per observed one, as a real database holds
+FORMAT = 2  # bump when the written maps change, so the cache is rebuilt
+
+# Runs the child and prints its wall time and peak RSS: RUSAGE_CHILDREN covers only this child.
+WRAPPER = """
+import json, resource, subprocess, sys, time
+start = time.perf_counter()
+done = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+wall = time.perf_counter() - start
+rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+print(json.dumps({"rc": done.returncode, "wall_s": wall, "peak_mib": rss, "err": done.stderr}))
+"""
+
+
+# ---------------------------------------------------------------- writing a COLMAP project
+
+
+def quaternions(rotations: np.ndarray) -> np.ndarray:
+    """(M, 4) unit quaternions (w, x, y, z) of (M, 3, 3) rotation matrices."""
+    out = np.empty((len(rotations), 4))
+    for i, r in enumerate(rotations):  # Shepperd's method, branch on the largest term
+        t = np.trace(r)
+        k = int(np.argmax([t, r[0, 0], r[1, 1], r[2, 2]]))
+        if k == 0:
+            s = np.sqrt(1 + t) * 2
+            q = [s / 4, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+        elif k == 1:
+            s = np.sqrt(1 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
+            q = [(r[2, 1] - r[1, 2]) / s, s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+        elif k == 2:
+            s = np.sqrt(1 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
+            q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s]
+        else:
+            s = np.sqrt(1 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
+            q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4]
+        out[i] = q
+    return out
+
+
+def keypoint_ranks(scene: render_bench.Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Each observation's keypoint index in its image, and observations per image."""
+    point = np.repeat(np.arange(len(scene.xyz)), np.diff(scene.track_offsets))
+    by_image = np.lexsort((point, scene.obs_image))
+    counts = np.bincount(scene.obs_image, minlength=len(scene.poses))
+    firsts = np.cumsum(counts) - counts
+    rank = np.empty(len(point), np.int64)
+    rank[by_image] = np.arange(len(point)) - firsts[scene.obs_image[by_image]]
+    return rank, counts
+
+
+def write_model(folder: Path, scene: render_bench.Scene, rank: np.ndarray, counts: np.ndarray):
+    """cameras.bin, images.bin and points3D.bin, byte for byte as COLMAP writes them."""
+    folder.mkdir(parents=True, exist_ok=True)
+    cam = scene.camera
+    head = np.array([1], "<u8").tobytes() + np.array([1, 1], "<i4").tobytes()
+    head += np.array([cam.width, cam.height], "<u8").tobytes()
+    (folder / "cameras.bin").write_bytes(head + np.asarray(cam.params, "<f8").tobytes())
+
+    rng = np.random.default_rng(1)
+    point = np.repeat(np.arange(len(scene.xyz)), np.diff(scene.track_offsets))
+    by_image = np.lexsort((point, scene.obs_image))
+    quats = quaternions(scene.poses[:, :, :3])
+    kp_dtype = np.dtype([("xy", "<f8", 2), ("id", "<i8")])
+    parts, start = [np.array([len(scene.poses)], "<u8").tobytes()], 0
+    for i in range(len(scene.poses)):
+        mine = by_image[start : start + counts[i]]
+        start += counts[i]
+        extra = int(counts[i] * EXTRA_KEYPOINTS)
+        kps = np.zeros(counts[i] + extra, kp_dtype)
+        kps["xy"][: counts[i]] = scene.obs_uv[mine]
+        kps["id"][: counts[i]] = point[mine] + 1
+        kps["xy"][counts[i] :] = rng.uniform(0, 1, (extra, 2)) * [cam.width, cam.height]
+        kps["id"][counts[i] :] = -1
+        parts += [
+            np.array([i + 1], "<i4").tobytes(),
+            np.concatenate([quats[i], scene.poses[i, :, 3]]).astype("<f8").tobytes(),
+            np.array([1], "<i4").tobytes(),
+            f"survey_{i + 1:04d}.jpg".encode() + b"\0",
+            np.array([len(kps)], "<u8").tobytes(),
+            kps.tobytes(),
+        ]
+    (folder / "images.bin").write_bytes(b"".join(parts))
+
+    lengths = np.diff(scene.track_offsets)
+    parts = [np.array([len(scene.xyz)], "<u8").tobytes()]
+    # Points are in blocks of one track length (survey_scene orders them so): fixed-size records.
+    for length in np.unique(lengths):
+        ids = np.flatnonzero(lengths == length)
+        record = np.dtype(
+            [
+                ("id", "<u8"),
+                ("xyz", "<f8", 3),
+                ("rgb", "u1", 3),
+                ("error", "<f8"),
+                ("length", "<u8"),
+                ("track", "<u4", (int(length), 2)),
+            ]
+        )
+        block = np.zeros(len(ids), record)
+        block["id"], block["xyz"], block["rgb"] = ids + 1, scene.xyz[ids], scene.rgb[ids]
+        block["error"], block["length"] = 0.5, length
+        elements = scene.track_offsets[ids][:, None] + np.arange(length)
+        block["track"][:, :, 0] = scene.obs_image[elements] + 1
+        block["track"][:, :, 1] = rank[elements]
+        assert ids[0] + len(ids) - 1 == ids[-1], "points must be in blocks of one track length"
+        parts.append(block.tobytes())
+    (folder / "points3D.bin").write_bytes(b"".join(parts))
+
+
+def write_database(path: Path, scene: render_bench.Scene, counts: np.ndarray, seed: int) -> None:
+    """A COLMAP 4.x database (schema copied from the bundled example) with keypoints, SIFT."""
+    example = REPO / "examples" / "room" / "database.db"
+    src = sqlite3.connect(f"file:{example}?mode=ro&immutable=1", uri=True)
+    schema = [r[0] for r in src.execute("SELECT sql FROM sqlite_master WHERE sql IS NOT NULL")]
+    src.close()
+    path.unlink(missing_ok=True)
+    conn = sqlite3.connect(path)
+    for sql in schema:
+        if "sqlite_sequence" not in sql:
+            conn.execute(sql)
+    cam = scene.camera
+    conn.execute(
+        "INSERT INTO cameras VALUES (1, 1, ?, ?, ?, 0)",
+        (cam.width, cam.height, np.asarray(cam.params, "<f8").tobytes()),
+    )
+    for i in range(len(scene.poses)):
+        rows = int(counts[i]) + int(counts[i] * EXTRA_KEYPOINTS)
+        rng = np.random.default_rng([seed, i])
+        conn.execute("INSERT INTO images VALUES (?, ?, 1)", (i + 1, f"survey_{i + 1:04d}.jpg"))
+        xy = rng.uniform(0, 1, (rows, 2)).astype(np.float32) * [cam.width, cam.height]
+        conn.execute("INSERT INTO keypoints VALUES (?, ?, 2, ?)", (i + 1, rows, xy.tobytes()))
+        sift = rng.integers(0, 256, (rows, 128), dtype=np.uint8)
+        conn.execute("INSERT INTO descriptors VALUES (?, 0, ?, 128, ?)", (i + 1, rows, sift.data))
+    conn.commit()
+    conn.close()
+
+
+def build(points: int, cameras: int, seed: int = 0) -> Path:
+    """The project folder of the survey map of this size, built once and cached."""
+    root = OUT / f"survey_{points}x{cameras}"
+    stamp = root / "built.json"
+    want = {"points": points, "cameras": cameras, "seed": seed, "format": FORMAT}
+    if stamp.is_file() and json.loads(stamp.read_text()) == want:
+        return root
+    start = time.perf_counter()
+    scene = render_bench.survey_scene(points, cameras, seed)
+    rank, counts = keypoint_ranks(scene)
+    write_model(root / "sparse" / "0", scene, rank, counts)
+    write_database(root / "database.db", scene, counts, seed)
+    photos = root / "images"
+    photos.mkdir(exist_ok=True)
+    grey = np.full((48, 64, 3), 128, np.uint8)
+    jpeg = cv2.imencode(".jpg", grey)[1].tobytes()
+    for i in range(cameras):
+        (photos / f"survey_{i + 1:04d}.jpg").write_bytes(jpeg)
+    stamp.write_text(json.dumps(want))
+    print(f"built {root.name} in {time.perf_counter() - start:.1f} s", flush=True)
+    return root
+
+
+# ---------------------------------------------------------------- measuring
+
+
+def info_run(root: Path) -> dict:
+    """Wall time and peak RSS of one `sfmaudit info MAP` in a fresh process."""
+    cli = [sys.executable, "-c", "from sfmaudit.cli import main; main()", "info", str(root)]
+    done = subprocess.run(
+        [sys.executable, "-c", WRAPPER, *cli], capture_output=True, text=True, check=True
+    )
+    result = json.loads(done.stdout)
+    if result["rc"] != 0:
+        raise RuntimeError(f"sfmaudit info {root} failed: {result['err']}")
+    return result
+
+
+def load_split(root: Path) -> dict:
+    """Seconds of load_map, and of its descriptor gather alone, in this process."""
+    from sfmaudit import colmap_io
+    from sfmaudit.sfmmap import _descriptors, load_map
+    from sfmaudit.source import open_source
+
+    with open_source(str(root), progress=False) as source:
+        start = time.perf_counter()
+        sfm = load_map(source)
+        total = time.perf_counter() - start
+        points = colmap_io.read_points3D(source.model_dir, source.model_format)
+        names = {i: im.name for i, im in sfm.images.items()}
+        start = time.perf_counter()
+        _descriptors(source.database, points, names, 0)
+        gather = time.perf_counter() - start
+    return {"load_map_s": total, "descriptors_s": gather, "model_read_s": total - gather}, sfm
+
+
+def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict:
+    """Everything this bench reports for one map."""
+    root = build(points, cameras)
+    infos = [info_run(root) for _ in range(runs)]
+    split, sfm = load_split(root)
+    timing = render_bench.time_views(sfm, render_bench.spread_views(sfm, views), size, 3)
+    obs = int(sfm.track_lengths.sum())
+    db_mib = (root / "database.db").stat().st_size / 2**20
+    del sfm
+    return {
+        "map": root.name,
+        "points": points,
+        "cameras": cameras,
+        "observations": obs,
+        "database_mib": db_mib,
+        "info_wall_s": float(np.median([r["wall_s"] for r in infos])),
+        "info_wall_runs_s": [r["wall_s"] for r in infos],
+        "info_peak_mib": float(max(r["peak_mib"] for r in infos)),
+        **split,
+        "render": timing,
+    }
+
+
+def table(rows: list[dict], size: int) -> str:
+    """The markdown report."""
+    out = [
+        "# Scale: `sfmaudit info` and render() on synthetic survey maps",
+        "",
+        "`python bench/scale.py`: the survey scene of bench/render.py (a town under a grid of "
+        "nadir PINHOLE 1024x768 cameras, tracks = the cameras whose frame holds the point), "
+        "written as a COLMAP project with a 4.x database (SIFT for every keypoint, 25 % of "
+        "them untriangulated) and small JPEGs. `info`: fresh subprocess, median wall of the "
+        "runs, peak RSS. Load split measured in-process. Render: centre crop "
+        f"{size}², median of 3 alternating repeats per view, ours vs the sort-all baseline. "
+        "Shared, noisy 2-core machine.",
+        "",
+        "| map | points | cameras | observations | db MiB | info s | info peak MiB | "
+        "model read s | descriptors s | µs/point (info) | render ms | baseline ms | ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        t = r["render"]
+        out.append(
+            f"| {r['map']} | {r['points']:,} | {r['cameras']:,} | {r['observations']:,} | "
+            f"{r['database_mib']:.0f} | {r['info_wall_s']:.2f} | {r['info_peak_mib']:.0f} | "
+            f"{r['model_read_s']:.2f} | {r['descriptors_s']:.2f} | "
+            f"{r['info_wall_s'] / r['points'] * 1e6:.2f} | {t['median_ours_s'] * 1e3:.1f} | "
+            f"{t['median_baseline_s'] * 1e3:.1f} | {t['median_ratio']:.1f}× |"
+        )
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    """Build (or reuse) the maps, measure them, write bench/results/scale.md and .json."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", nargs="+", default=["100000x100", "100000x1000", "1000000x1000"])
+    ap.add_argument("--runs", type=int, default=3, help="info runs per map")
+    ap.add_argument("--views", type=int, default=5, help="cameras timed per map")
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--build-only", action="store_true")
+    args = ap.parse_args()
+    sizes = [tuple(int(v) for v in spec.split("x")) for spec in args.maps]
+    if args.build_only:
+        for points, cameras in sizes:
+            build(points, cameras)
+        return
+    rows = []
+    for points, cameras in sizes:
+        rows.append(measure(points, cameras, args.runs, args.views, args.size))
+        print(json.dumps({k: v for k, v in rows[-1].items() if k != "render"}), flush=True)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.with_suffix(".md").write_text(table(rows, args.size))
+    RESULTS.with_suffix(".json").write_text(json.dumps(rows, indent=2))
+    print(table(rows, args.size))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""--jobs gives the same summary as one job; --time-budget scans a spread-out prefix."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import make_map
+
+from sfmaudit.cli import main
+from sfmaudit.scan import reid_metrics
+from sfmaudit.viewpoints import farthest_point_sample, spread_order
+
+_VOLATILE = {"timing_s", "created_utc", "command", "versions"}
+
+
+def _stable(value):
+    """A summary without timings, times and the command line."""
+    if isinstance(value, dict):
+        return {k: _stable(v) for k, v in value.items() if k not in _VOLATILE}
+    if isinstance(value, list):
+        return [_stable(v) for v in value]
+    return value
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory):
+    """A small map with photos."""
+    return make_map(tmp_path_factory.mktemp("jobs") / "map", num_points=300, photos=True)
+
+
+def _scan(project, out, *extra) -> dict:
+    """Scan and return summary.json."""
+    args = ["scan", str(project), "-o", str(out), "--size", "64", "-q", "--no-reid", *extra]
+    result = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert result.exit_code in (0, 1), result.output
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_two_jobs_give_the_same_summary_as_one(project, tmp_path):
+    one = _scan(project, tmp_path / "one", "--jobs", "1")
+    two = _scan(project, tmp_path / "two", "--jobs", "2")
+    assert _stable(one) == _stable(two)
+    assert one["aggregate"]["scored"] == 6
+
+
+def test_a_spent_time_budget_scans_fewer_cameras_and_says_so(project, tmp_path):
+    summary = _scan(project, tmp_path / "tb", "--jobs", "1", "--time-budget", "0.001s")
+    assert summary["aggregate"]["cameras"] == 1  # the first view starts before any time passes
+    assert any("time budget" in note for note in summary["view_notes"])
+    lo, hi = summary["leak"]["ssim"]["ci"]
+    assert lo <= summary["aggregate"]["mean"]["leak"] <= hi
+
+
+def test_time_budget_rejects_what_is_not_a_duration(project, tmp_path):
+    result = CliRunner().invoke(main, ["scan", str(project), "--time-budget", "soon"])
+    assert result.exit_code == 2 and "duration" in result.output
+
+
+def test_spread_order_prefixes_are_the_farthest_point_samples():
+    points = np.random.default_rng(0).normal(size=(40, 3))
+    order = spread_order(points, seed=2)
+    assert sorted(order.tolist()) == list(range(40))
+    for k in (1, 5, 17):
+        assert sorted(order[:k].tolist()) == farthest_point_sample(points, k, seed=2).tolist()
+
+
+def test_reid_above_chance_is_zero_at_chance_and_one_when_always_first():
+    hit = {"hit_top1": True, "hit_top5": True, "chance_top1": 0.25}
+    miss = {"hit_top1": False, "hit_top5": False, "chance_top1": 0.25}
+    assert reid_metrics(hit)["reid"] == 1
+    # One hit in four at chance 1/4: the mean is 0.
+    mean = np.mean([reid_metrics(r)["reid"] for r in (hit, miss, miss, miss)])
+    assert mean == pytest.approx(0)
