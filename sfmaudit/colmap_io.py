@@ -130,11 +130,17 @@ def read_points3D_bin(path: Path) -> PointArrays:
         off += _POINT_HEAD + 8 * length
     _end(path, off, size, "point")
     buf = np.frombuffer(data, np.uint8)
-    head = _gather(buf, starts, _POINT_HEAD)
+    # A byte mask, not index arrays: an int64 index per byte would cost 8x the file in memory.
+    # Runs: the 8-byte count, then per point its 51-byte head and its 8-byte track elements.
+    runs = np.empty(2 * n + 1, np.int64)
+    runs[0], runs[1::2], runs[2::2] = 8, _POINT_HEAD, 8 * lengths
+    in_head = np.repeat(np.arange(2 * n + 1) % 2 == 1, runs)
+    head = buf[in_head].reshape(n, _POINT_HEAD)
+    in_head[:8] = True  # the point count is no track either
+    elements = buf[~in_head].view("<u4").reshape(-1, 2)
+    del in_head
     offsets = np.zeros(n + 1, np.int64)
     np.cumsum(lengths, out=offsets[1:])
-    first = np.repeat(starts + _POINT_HEAD - 8 * offsets[:-1], lengths)
-    elements = _gather(buf, first + 8 * np.arange(offsets[-1]), 8).view("<u4")
     return PointArrays(
         point3D_ids=head[:, 0:8].copy().view("<u8").ravel().astype(np.int64),
         xyz=head[:, 8:32].copy().view("<f8").reshape(n, 3),
@@ -200,7 +206,9 @@ def read_points3D(model_dir: Path, fmt: str) -> PointArrays:
             f"{int(bad.sum())} points have non-finite coordinates "
             f"(first: point3D_id {points.point3D_ids[bad][0]})",
         )
-    if len(np.unique(points.point3D_ids)) != len(points.point3D_ids):
+    ids = points.point3D_ids
+    # COLMAP writes ids in increasing order: then no sort is needed to rule out duplicates.
+    if not (np.diff(ids) > 0).all() and len(np.unique(ids)) != len(ids):
         raise InputError(path, "duplicate point3D_id")
     return points
 

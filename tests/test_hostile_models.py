@@ -301,6 +301,20 @@ def test_a_camera_that_cannot_project_costs_its_images(root, camera):
     assert all(im.problem and "camera 1" in im.problem for im in sfm.images.values())
 
 
+@pytest.mark.parametrize("camera", ["width 0", "focal 0", "focal nan", "focal -1"])
+def test_a_scan_of_a_map_whose_cameras_cannot_project_never_passes(root, tmp_path, camera):
+    (root / "sparse/0/cameras.bin").write_bytes(_cameras_bin([BAD_CAMERAS[camera]]))
+    out = tmp_path / "report"
+    args = ["scan", str(root), "-o", str(out), "--size", "64", "-q", "--jobs", "1", "--no-reid"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["verdict"] == "unscored" and summary["aggregate"]["scored"] == 0
+    registered = [c for c in summary["cameras"] if c["kind"] != "virtual"]
+    assert registered and all(c["kind"] == "unusable" for c in registered)
+    assert all("camera 1" in c["note"] for c in registered)
+
+
 def test_one_bad_camera_costs_only_its_images(root):
     bad = (2, 1, 640, 480, [0.0, 500.0, 320.0, 240.0])
     (root / "sparse/0/cameras.bin").write_bytes(_cameras_bin([CAMERA, bad]))

@@ -40,6 +40,7 @@ _VOLATILE = {
     "command",
     "versions",
     "source",
+    "next_step",  # holds the map's path
     "seconds",
     "seconds_per_query",
     "extract_seconds_per_query",
