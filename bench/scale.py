@@ -16,9 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -251,6 +253,88 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
     }
 
 
+SCAN_STAGES = ("render_s", "visib_s", "coarse_s", "refine_s", "score_s", "subsets_s", "reid_s")
+
+
+def scan_wall(root: Path, args: list[str]) -> dict:
+    """Wall time and CPU seconds (with children) of one `sfmaudit scan` in a fresh process."""
+    with tempfile.TemporaryDirectory(prefix="scale-scan-") as out:
+        cli = [sys.executable, "-c", "from sfmaudit.cli import main; main()", "scan", str(root)]
+        cli += ["-o", f"{out}/r", "-q", *args]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        done = subprocess.run(cli, capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if done.returncode not in (0, 1):
+            raise RuntimeError(f"scan failed: {done.stderr.strip()[-400:]}")
+        summary = json.loads(Path(f"{out}/r/summary.json").read_text())
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    stages: dict[str, float] = {}
+    for cam in summary["cameras"]:
+        for key in SCAN_STAGES:
+            stages[key] = stages.get(key, 0.0) + cam["timing_s"].get(key, 0.0)
+    cameras = max(len(summary["cameras"]), 1)
+    return {
+        "args": args,
+        "cameras": len(summary["cameras"]),
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "stage_s_per_camera": {k: v / cameras for k, v in stages.items()},
+    }
+
+
+def scan_costs(points: int, cameras: int, sample: int, size: int, full: bool) -> dict:
+    """Per-camera stage costs, --jobs 1 against --jobs 2 on one sample, and the full scan."""
+    root = build(points, cameras)
+    common = ["--size", str(size), "--no-reid"]
+    sampled = [*common, "--max-cameras", str(sample)]
+    out = {
+        "map": root.name,
+        "jobs1": scan_wall(root, [*sampled, "--jobs", "1", "--threads", "1", "--no-subsets"]),
+        "jobs2": scan_wall(root, [*sampled, "--jobs", "2", "--no-subsets"]),
+        "subsets": scan_wall(root, [*sampled, "--jobs", "2"]),
+    }
+    if full:
+        out["full"] = scan_wall(root, [*common, "--jobs", "2", "--no-subsets"])
+    return out
+
+
+def scan_table(cost: dict, size: int) -> str:
+    """The scan part of the report."""
+    j1, j2, sub = cost["jobs1"], cost["jobs2"], cost["subsets"]
+    stages = j1["stage_s_per_camera"]
+    lines = [
+        "",
+        f"## Scanning {cost['map']} at {size}² (short side, whole frame)",
+        "",
+        "Fresh `sfmaudit scan` processes, `--no-reid`; CPU seconds include every worker. "
+        f"{j1['cameras']} cameras spread over the map (`--max-cameras`).",
+        "",
+        "| run | cameras | wall s | CPU s | CPU s / camera | wall s / camera |",
+        "|---|---|---|---|---|---|",
+    ]
+    runs = [("--jobs 1 --threads 1 --no-subsets", j1), ("--jobs 2 --no-subsets", j2)]
+    runs.append(("--jobs 2 (subset attacks)", sub))
+    if "full" in cost:
+        runs.append(("full map, --jobs 2 --no-subsets", cost["full"]))
+    for label, r in runs:
+        lines.append(
+            f"| `{label}` | {r['cameras']} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
+            f"{r['cpu_s'] / r['cameras']:.2f} | {r['wall_s'] / r['cameras']:.2f} |"
+        )
+    lines += [
+        "",
+        f"`--jobs 2` against `--jobs 1`: wall ×{j1['wall_s'] / j2['wall_s']:.2f} faster (one run "
+        "each, same cameras).",
+        "",
+        "Seconds per camera by stage (`--jobs 1`, one thread, so wall ≈ CPU): "
+        + ", ".join(f"{k[:-2]} {v:.3f}" for k, v in stages.items())
+        + ".",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def table(rows: list[dict], size: int) -> str:
     """The markdown report."""
     out = [
@@ -288,20 +372,35 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=5, help="cameras timed per map")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--build-only", action="store_true")
+    ap.add_argument(
+        "--scan", default=None, metavar="PxC", help="also time scans of this map, e.g. 1000000x1000"
+    )
+    ap.add_argument("--scan-cameras", type=int, default=16, help="cameras of the sampled scans")
+    ap.add_argument("--full", action="store_true", help="and the full scan of every camera")
+    ap.add_argument("--scan-only", action="store_true", help="only the scan part (reuse the rest)")
     args = ap.parse_args()
     sizes = [tuple(int(v) for v in spec.split("x")) for spec in args.maps]
     if args.build_only:
         for points, cameras in sizes:
             build(points, cameras)
         return
-    rows = []
-    for points, cameras in sizes:
-        rows.append(measure(points, cameras, args.runs, args.views, args.size))
-        print(json.dumps({k: v for k, v in rows[-1].items() if k != "render"}), flush=True)
+    if args.scan_only and RESULTS.with_suffix(".json").is_file():
+        saved = json.loads(RESULTS.with_suffix(".json").read_text())
+        rows = saved["maps"] if isinstance(saved, dict) else saved
+    else:
+        rows = []
+        for points, cameras in sizes:
+            rows.append(measure(points, cameras, args.runs, args.views, args.size))
+            print(json.dumps({k: v for k, v in rows[-1].items() if k != "render"}), flush=True)
+    text, doc = table(rows, args.size), {"maps": rows}
+    if args.scan:
+        points, cameras = (int(v) for v in args.scan.split("x"))
+        doc["scan"] = scan_costs(points, cameras, args.scan_cameras, args.size, args.full)
+        text += scan_table(doc["scan"], args.size)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.with_suffix(".md").write_text(table(rows, args.size))
-    RESULTS.with_suffix(".json").write_text(json.dumps(rows, indent=2))
-    print(table(rows, args.size))
+    RESULTS.with_suffix(".md").write_text(text)
+    RESULTS.with_suffix(".json").write_text(json.dumps(doc, indent=2))
+    print(text)
 
 
 if __name__ == "__main__":

@@ -577,6 +577,9 @@ def tradeoff_plot(records: list[dict], width: int = 520, height: int = 320) -> d
                 "label": r["label"],
                 "colour": PALETTE[k % len(PALETTE)],
                 "title": f"{r['label']}: recall {x:.0%}, mean leak {y:.3f}",
+                # Labels of points on the right half go to their left, inside the plot.
+                "anchor": "end" if x > 0.5 else "start",
+                "dx": -8 if x > 0.5 else 8,
             }
         )
     ticks_y = [

@@ -443,3 +443,21 @@ def test_a_weaker_cascade_never_lowers_the_reported_leak(sfm, models, monkeypatc
     audited = scan_view(sfm, view, attack, 128, photo, note)
     assert pure.attack_used == "cascade" and audited.attack_used == "interpolation"
     assert audited.scores.ssim > pure.scores.ssim
+
+
+def test_a_whole_frame_of_any_size_goes_through_the_nets_and_comes_back_at_its_size(sfm, models):
+    from sfmaudit.render import Crop, render
+
+    image = sfm.images[min(sfm.images)]
+    camera = sfm.cameras[image.camera_id]
+    crop = Crop.full(camera.width, camera.height, 100)  # 134x100: no multiple of 64
+    fm = render(sfm, camera, image.cam_from_world, crop)
+    attack = _attack(sfm, models, visibility="net")
+    keep = attack.keep(fm, {})
+    out = attack.reconstruct(fm, keep, {})
+    assert fm.depth.shape == (100, 134) and out.shape == (100, 134, 3)
+    # The coarse test net copies colour: a pixel holding a kept point comes back as its colour.
+    ys, xs = np.nonzero(keep & fm.valid)
+    np.testing.assert_allclose(
+        out[ys, xs], 0.5 * (fm.rgb[ys, xs] / 127.5 - 1) * 0.5 + 0.5, atol=0.02
+    )
