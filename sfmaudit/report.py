@@ -544,18 +544,25 @@ def camera_plot(
         if t.metric == metric and 0 <= t.value <= 1
     ]
     return {
-        "width": width,
-        "height": height,
-        "left": left,
-        "right": width - right,
-        "top": top,
-        "bottom": height - bottom,
+        **_frame(width, height, left, right, top, bottom),
         "metric": metric,
         "lines": lines,
         "ticks": ticks,
         "xlabels": xlabels,
         "gates": gates,
         "empty": not any(line["dots"] for line in lines),
+    }
+
+
+def _frame(width: int, height: int, left: int, right: int, top: int, bottom: int) -> dict:
+    """An SVG plot's size and the edges of its inner area (margins given)."""
+    return {
+        "width": width,
+        "height": height,
+        "left": left,
+        "right": width - right,
+        "top": top,
+        "bottom": height - bottom,
     }
 
 
@@ -588,12 +595,7 @@ def tradeoff_plot(records: list[dict], width: int = 520, height: int = 320) -> d
     ]
     ticks_x = [{"x": round(left + inner_w * v, 1), "label": f"{v:.0%}"} for v in (0, 0.5, 1)]
     return {
-        "width": width,
-        "height": height,
-        "left": left,
-        "right": width - right,
-        "top": top,
-        "bottom": height - bottom,
+        **_frame(width, height, left, right, top, bottom),
         "dots": dots,
         "ticks_y": ticks_y,
         "ticks_x": ticks_x,

@@ -8,21 +8,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import make_map
+from test_summary_golden import _stable
 
 from sfmaudit.cli import main
 from sfmaudit.scan import reid_metrics
 from sfmaudit.viewpoints import farthest_point_sample, spread_order
-
-_VOLATILE = {"timing_s", "created_utc", "command", "versions"}
-
-
-def _stable(value):
-    """A summary without timings, times and the command line."""
-    if isinstance(value, dict):
-        return {k: _stable(v) for k, v in value.items() if k not in _VOLATILE}
-    if isinstance(value, list):
-        return [_stable(v) for v in value]
-    return value
 
 
 @pytest.fixture(scope="module")
