@@ -245,6 +245,33 @@ def leak_cost(sfm: SfmMap, size: int, cameras: int, models: Path, threads: int) 
     }
 
 
+def utility_cost(sfm: SfmMap, queries: int, seed: int = 0) -> dict:
+    """Seconds per query of compare's localisation: SIFT once per photo, then per variant."""
+    from sfmaudit.utility import (
+        database_descriptors,
+        evaluate_utility,
+        queries_from_map,
+        sift_settings_from_database,
+    )
+
+    chosen = queries_from_map(sfm, queries, seed)
+    settings = sift_settings_from_database(sfm.source.database)
+    start = time.perf_counter()
+    util = evaluate_utility(
+        sfm, chosen, database_descriptors(sfm), scale=None, seed=seed, sift=settings
+    )
+    first = (time.perf_counter() - start) / max(len(chosen), 1)
+    start = time.perf_counter()  # a second variant: the query photos' SIFT is cached
+    evaluate_utility(sfm, chosen, database_descriptors(sfm), scale=None, seed=seed, sift=settings)
+    again = (time.perf_counter() - start) / max(len(chosen), 1)
+    return {
+        "queries": len(chosen),
+        "localised": util.localised,
+        "first_variant_s_per_query": first,
+        "next_variant_s_per_query": again,
+    }
+
+
 def _row(r: dict) -> str:
     """One table line."""
     p = r["per_camera_s"]
@@ -295,6 +322,13 @@ def main() -> None:
                 )
                 rows += time_map(
                     "example room", sfm, args.sizes, args.cameras, models, args.threads
+                )
+                cost = utility_cost(sfm, args.cameras)
+                leak_rows.append({"utility": cost})
+                print(
+                    f"# localisation (compare): {cost['localised']} of {cost['queries']} queries,"
+                    f" {cost['first_variant_s_per_query']:.3f} s per query for the first variant "
+                    f"(SIFT included), {cost['next_variant_s_per_query']:.3f} s for each next one"
                 )
                 if models is not None:
                     for size in args.sizes:
