@@ -166,8 +166,18 @@ def count_rows(path: Path, table: str) -> int:
         return int(conn.execute(f"SELECT count(*) FROM '{table}'").fetchone()[0])
 
 
-def copy_database(src: Path, dst: Path, drop_descriptors: bool = False) -> None:
-    """Copy database `src` to the new file `dst`, schema untouched, descriptors optional."""
+def copy_database(
+    src: Path,
+    dst: Path,
+    drop_descriptors: bool = False,
+    keep_rows: dict[int, np.ndarray] | None = None,
+) -> None:
+    """Copy database `src` to the new file `dst`, schema untouched, descriptors optional.
+
+    `keep_rows` (database image_id -> keypoint indices) zeroes every other descriptor row:
+    a subsampled map must not ship the appearance of the keypoints it dropped. Rows are
+    zeroed, not deleted, so keypoint indices stay valid.
+    """
     with connect_readonly(src) as conn:
         out = sqlite3.connect(dst)
         try:
@@ -175,10 +185,30 @@ def copy_database(src: Path, dst: Path, drop_descriptors: bool = False) -> None:
             out.execute("PRAGMA journal_mode=DELETE")  # a release file with no -wal companion
             if drop_descriptors:
                 out.execute("DELETE FROM descriptors")
+            elif keep_rows is not None:
+                _zero_rows(out, keep_rows)
+            if drop_descriptors or keep_rows is not None:
                 out.commit()
                 out.execute("VACUUM")  # freed pages would otherwise still hold the descriptors
         finally:
             out.close()
+
+
+def _zero_rows(conn: sqlite3.Connection, keep_rows: dict[int, np.ndarray]) -> None:
+    """Zero each image's descriptor rows outside `keep_rows[image_id]` (all of them if absent)."""
+    for image_id, rows, cols, data in conn.execute(
+        "SELECT image_id, rows, cols, data FROM descriptors"
+    ).fetchall():
+        if not rows or not cols or data is None or len(data) != rows * cols:
+            continue  # an empty or foreign-typed table: nothing SIFT-shaped to keep or drop
+        table = np.frombuffer(data, np.uint8).reshape(rows, cols).copy()
+        mask = np.zeros(rows, bool)
+        keep = np.asarray(keep_rows.get(image_id, ()), np.int64)
+        mask[keep[(keep >= 0) & (keep < rows)]] = True
+        table[~mask] = 0
+        conn.execute(
+            "UPDATE descriptors SET data = ? WHERE image_id = ?", (table.tobytes(), image_id)
+        )
 
 
 _BATCH = 256  # image ids per `IN (...)` query: well under SQLite's 999-parameter floor

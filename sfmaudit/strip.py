@@ -118,6 +118,20 @@ def _check_output(out: Path, sfm: SfmMap, force: bool = False) -> None:
             raise InputError(out, "output must not lie inside the input map")
 
 
+def _kept_keypoints(sfm: SfmMap, database: Path) -> dict[int, np.ndarray]:
+    """Database image_id -> keypoint indices that the kept points' tracks observe."""
+    by_name = db.read_images(database)
+    order = np.argsort(sfm.track_image_ids, kind="stable")
+    ids, starts = np.unique(sfm.track_image_ids[order], return_index=True)
+    groups = np.split(sfm.track_point2D_idxs[order], starts[1:]) if len(order) else []
+    out = {}
+    for image_id, keypoints in zip(ids.tolist(), groups, strict=True):
+        row = by_name.get(sfm.images[image_id].name) if image_id in sfm.images else None
+        if row is not None:
+            out[row.image_id] = keypoints
+    return out
+
+
 def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False) -> None:
     """Write `strip(sfm, spec)` as a COLMAP model (+ database) in `out`, all or nothing."""
     if sfm.source is None:
@@ -138,7 +152,13 @@ def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False)
     try:
         (rec.write_binary if source.model_format == "bin" else rec.write_text)(str(tmp))
         if source.database is not None:
-            db.copy_database(source.database, tmp / "database.db", drop_descriptors=spec.sift)
+            keep_rows = _kept_keypoints(stripped, source.database) if spec.keep < 1 else None
+            db.copy_database(
+                source.database,
+                tmp / "database.db",
+                drop_descriptors=spec.sift,
+                keep_rows=keep_rows,
+            )
         old = None
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=".sfmaudit-old-", dir=out.parent))

@@ -101,3 +101,28 @@ def test_strip_rejects_an_unknown_attribute_as_usage_error(tmp_path):
     src = make_map(tmp_path / "m")
     result = CliRunner().invoke(main, ["strip", str(src), str(tmp_path / "o"), "--strip", "pose"])
     assert result.exit_code == 2 and "unknown strip" in result.output
+
+
+def test_a_subsample_ships_no_descriptor_of_the_keypoints_it_dropped(tmp_path):
+    import sqlite3
+
+    root = make_map(tmp_path / "map", num_points=400, photos=False)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["strip", str(root), str(out), "--keep", "0.25"])
+    assert result.exit_code == 0, result.output
+    with open_source(str(out)) as source:
+        kept = load_map(source)
+    observed = {(int(i), int(k)) for i, k in zip(kept.track_image_ids, kept.track_point2D_idxs)}
+    names = {im.name: i for i, im in kept.images.items()}
+    conn = sqlite3.connect(out / "database.db")
+    db_names = dict(conn.execute("SELECT image_id, name FROM images"))
+    nonzero = set()
+    for db_id, rows, cols, data in conn.execute(
+        "SELECT image_id, rows, cols, data FROM descriptors"
+    ):
+        table = np.frombuffer(data, np.uint8).reshape(rows, cols)
+        image_id = names[db_names[db_id]]
+        nonzero |= {(image_id, int(r)) for r in np.flatnonzero(table.any(axis=1))}
+    conn.close()
+    assert nonzero and nonzero <= observed  # only the kept points' observations keep appearance
+    assert kept.descriptors is not None and kept.descriptors.any(axis=1).all()
