@@ -112,7 +112,8 @@ def test_a_subsample_ships_no_descriptor_of_the_keypoints_it_dropped(tmp_path):
     assert result.exit_code == 0, result.output
     with open_source(str(out)) as source:
         kept = load_map(source)
-    observed = {(int(i), int(k)) for i, k in zip(kept.track_image_ids, kept.track_point2D_idxs)}
+    pairs = zip(kept.track_image_ids, kept.track_point2D_idxs, strict=True)
+    observed = {(int(i), int(k)) for i, k in pairs}
     names = {im.name: i for i, im in kept.images.items()}
     conn = sqlite3.connect(out / "database.db")
     db_names = dict(conn.execute("SELECT image_id, name FROM images"))
