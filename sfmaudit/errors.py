@@ -38,3 +38,7 @@ class InputError(Exception):
         self.path = str(path)
         self.problem = short_problem(problem)
         super().__init__(f"{shorten(self.path)}: {self.problem}")
+
+    def __reduce__(self):
+        """Pickle by (path, problem), so the error survives a worker process or a Ray task."""
+        return (type(self), (self.path, self.problem))

@@ -26,6 +26,7 @@ from rich.table import Table
 from rich.text import Text
 
 from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
+from .cluster import RayScan
 from .gate import DEFAULT_FAIL_ON
 from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
 from .report import ReportFolder, kept_recall, summarise, write_report, write_thumbs
@@ -178,6 +179,13 @@ def _options(*, attrs: bool) -> Callable:
                 default=None,
                 help="Worker processes, one camera each at a time, one onnxruntime thread "
                 "each; results identical to --jobs 1 [default: one per core].",
+            ),
+            click.option(
+                "--ray",
+                default=None,
+                metavar="auto|ADDRESS",
+                help="Run the cameras as tasks on a Ray cluster (auto: the running one; "
+                "replaces --jobs); results identical to --jobs 1. Needs the ray extra.",
             ),
             click.option(
                 "--size",
@@ -542,13 +550,20 @@ def _plan(sfm: SfmMap, specs: list[StripSpec | None], options: ScanOptions, gate
 
 
 def _run(
-    ui: Ui, folder: ReportFolder, plan: ScanPlan, jobs: int = 1
+    ui: Ui, folder: ReportFolder, plan: ScanPlan, jobs: int = 1, cluster: RayScan | None = None
 ) -> tuple[list[list[CameraResult]], list[list[dict[str, str]]]]:
-    """Attack every view of every variant, writing thumbnails as they come."""
+    """Attack every view of every variant (on `cluster` when given), writing thumbnails."""
     results: list[list[CameraResult]] = [[] for _ in plan.variants]
     thumbs: list[list[dict[str, str]]] = [[] for _ in plan.variants]
+    if cluster is not None:
+        ui.note(cluster.describe())
     with ui.stages(len(plan.views) * len(plan.variants)) as advance:
-        for i, result in iter_scan(plan, progress=advance, jobs=jobs):
+        rows = (
+            cluster.iter_scan(plan, progress=advance)
+            if cluster is not None
+            else iter_scan(plan, progress=advance, jobs=jobs)
+        )
+        for i, result in rows:
             thumbs[i].append(write_thumbs(folder, i, result))
             result.thumbs = {}  # on disk now; 200 cameras of arrays need not stay in memory
             results[i].append(result)
@@ -583,6 +598,8 @@ def _execute(
     gate = _gate(opts["fail_on"])
     options = _scan_options(opts)
     ui = Ui(opts["quiet"], opts["as_json"])
+    # Connected before the map loads: a wrong address fails in seconds, not after the gallery.
+    cluster = RayScan.connect(opts["ray"], options) if opts["ray"] else None
     with (
         open_source(map_spec, opts["database"], opts["images"], progress=ui.bars) as source,
         ReportFolder(opts["out"], _protected(source)) as folder,
@@ -596,7 +613,7 @@ def _execute(
                 ui.fallback(v)
         for text in plan.notes:
             ui.note(text)
-        results, thumbs = _run(ui, folder, plan, _jobs(opts))
+        results, thumbs = _run(ui, folder, plan, _jobs(opts), cluster)
         utilities = _utilities(ui, plan, opts) if compare else None
         summary = summarise(
             plan,
