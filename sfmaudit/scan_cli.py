@@ -5,35 +5,21 @@ from __future__ import annotations
 import json
 import os
 import shlex
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 
 import click
-from rich.console import Console
-from rich.markup import escape
-from rich.panel import Panel
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    SpinnerColumn,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-from rich.table import Table
-from rich.text import Text
 
 from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
 from .cluster import RayScan
 from .gate import DEFAULT_FAIL_ON
-from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
-from .report import ReportFolder, kept_recall, summarise, write_report, write_thumbs
+from .plan import Gate, ScanOptions, ScanPlan, build_plan
+from .report import ReportFolder, summarise, write_report, write_thumbs
 from .scan import CameraResult, iter_scan
 from .sfmmap import SfmMap, load_map
 from .source import MapSource, open_source
 from .strip import StripSpec, release_size
+from .terminal import Ui, print_compare, print_scan
 from .utility import variant_utilities
 from .viewpoints import DEFAULT_VIRTUAL
 
@@ -248,253 +234,6 @@ def _options(*, attrs: bool) -> Callable:
     return decorate
 
 
-# ---------------------------------------------------------------- terminal
-
-
-def _safe(text: object) -> str:
-    """Printable text: an image name must not steer the terminal."""
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
-
-
-def _width(stderr: bool) -> int | None:
-    """Terminal width; in a CI log (no terminal) wide enough that no table is cut at 80."""
-    probe = Console(stderr=stderr)
-    return None if probe.is_terminal else max(probe.width, 160)
-
-
-class Ui:
-    """Terminal output: bars and tables for people, loud warnings always, JSON when asked."""
-
-    def __init__(self, quiet: bool, as_json: bool):
-        self.err = Console(stderr=True, highlight=False, width=_width(True))
-        self.human = self.err if as_json else Console(highlight=False, width=_width(False))
-        self.quiet = quiet
-        self.tables = not quiet
-        self.bars = not quiet and self.err.is_terminal
-
-    def note(self, text: str) -> None:
-        """An informational line."""
-        if self.tables:
-            self.human.print(f"[dim]·[/] {escape(_safe(text))}")
-
-    def fallback(self, variant: Variant) -> None:
-        """Say loudly that no model was used for this variant."""
-        reason = variant.attack.fallback or "no model"
-        message = (
-            f"[bold]{escape(_safe(variant.label))}[/]: {escape(_safe(reason))}.\n"
-            "Falling back to the INTERPOLATION attack. It is a floor: the learned cascade "
-            "recovers more, so a pass does not mean the map is safe."
-        )
-        self.err.print(
-            Panel(
-                message,
-                title="[bold red]WARNING: no trained model[/]",
-                border_style="bold red",
-                expand=False,
-            )
-        )
-
-    @contextmanager
-    def loading(self, what: str) -> Iterator[None]:
-        """A spinner while something without a known length runs."""
-        columns = (SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn())
-        with Progress(*columns, console=self.err, transient=True, disable=not self.bars) as bar:
-            bar.add_task(what, total=None)
-            yield
-
-    @contextmanager
-    def stages(self, total: int) -> Iterator[Callable[[str], None]]:
-        """Bars for rendering, inference and scoring; yields `advance(stage)`."""
-        columns = (
-            TextColumn("{task.description:>10}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-        )
-        with Progress(*columns, console=self.err, transient=True, disable=not self.bars) as bar:
-            tasks = {
-                stage: bar.add_task(label, total=total)
-                for stage, label in (
-                    ("render", "rendering"),
-                    ("inference", "inference"),
-                    ("scoring", "scoring"),
-                )
-            }
-            yield lambda stage: bar.advance(tasks[stage])
-
-    def verdict(self, status: str, detail: str, out: Path) -> None:
-        """The one line that matters; printed even with -q, so a CI log always says it."""
-        word = {"leak": "LEAK", "pass": "PASS"}.get(status, "NOT SCORED")
-        if self.quiet:
-            self.human.print(Text(f"sfmaudit: {word}: {_safe(detail)} ({out / 'report.html'})"))
-            return
-        style = {"leak": "bold white on red", "pass": "bold white on green"}.get(
-            status, "bold black on yellow"
-        )
-        self.human.print(Text(f" {word} ", style=style), Text(" " + _safe(detail)))
-        self.human.print(f"report: {escape(str(out / 'report.html'))}")
-
-
-def _metric(value: float | None, digits: int = 3) -> str:
-    """Metric cell text."""
-    return "–" if value is None else f"{value:.{digits}f}"
-
-
-def _ci(block: dict | None) -> str:
-    """'0.21 [0.15, 0.27]' for a leak block, a dash when absent."""
-    if not block:
-        return "–"
-    lo, hi = block["ci"]
-    return f"{_metric(block['mean'])} [{_metric(lo, 2)}, {_metric(hi, 2)}]"
-
-
-def _reid_line(leak: dict) -> str | None:
-    """'re-identified: top-1 40% (chance 4%), top-5 ...' or None without re-identification."""
-    reid = leak.get("reid")
-    if not reid:
-        return None
-    return (
-        f"re-identified among {reid['gallery']} photos: top-1 {reid['top1']:.0%} "
-        f"(chance {reid['chance_top1']:.0%}), top-5 {reid['top5']:.0%} "
-        f"(chance {reid['chance_top5']:.0%})"
-    )
-
-
-def _print_scan(ui: Ui, summary: dict) -> None:
-    """Leak and scores, and the five most leaking cameras."""
-    if not ui.tables:
-        return
-    agg = summary["aggregate"]
-    table = Table(title=Text(f"sfmaudit scan — {_safe(summary['map']['source'])}"))
-    table.add_column("")
-    for name in ("leak", "SSIM", "MAE", "PSNR"):
-        table.add_column(name, justify="right")
-    for which in ("mean", "median"):
-        row = agg[which]
-        table.add_row(
-            which,
-            _metric(row.get("leak")),
-            _metric(row.get("ssim")),
-            _metric(row.get("mae")),
-            _metric(row.get("psnr"), 2),
-        )
-    most = agg.get("most_leaking")
-    if most:
-        table.add_row(
-            Text(f"most leaking: {_safe(most['camera'])}"),
-            _metric(most.get("leak")),
-            _metric(most.get("ssim")),
-            _metric(most.get("mae")),
-            _metric(most.get("psnr"), 2),
-        )
-    ui.human.print(table)
-    leak = summary["leak"]
-    ui.human.print(Text(f"mean leak {_ci(leak['ssim'])} ({leak['ci_level']:.0%} interval)"))
-    if reid := _reid_line(leak):
-        ui.human.print(Text(reid))
-    attack = summary["attack"]
-    line = f"attack {attack}, variant {summary['variant']}, visibility {summary['visibility']}"
-    ui.human.print(Text(f"{line}; {agg['scored']} of {agg['cameras']} viewpoints scored"))
-    scored = [c for c in summary["cameras"] if c["scores"]]
-    if scored:
-        top = Table(title="most leaking cameras")
-        for col in (
-            "rank",
-            "camera",
-            "leak",
-            "SSIM",
-            "reference SSIM",
-            "best attack",
-            "re-id rank",
-            "gate",
-        ):
-            top.add_column(
-                col, justify="left" if col in ("camera", "best attack", "gate") else "right"
-            )
-        ranked = sorted(scored, key=lambda c: -(c["leak"] or {}).get("ssim", c["scores"]["ssim"]))
-        for rank, cam in enumerate(ranked[:5], 1):
-            leak_c = cam["leak"] or {}
-            top.add_row(
-                str(rank),
-                Text(_safe(cam["name"])),
-                _metric(leak_c.get("ssim")),
-                _metric(cam["scores"]["ssim"]),
-                _metric((cam["reference"] or {}).get("ssim")),
-                Text(_safe((leak_c.get("attack") or {}).get("ssim", cam["attack_used"]))),
-                str(leak_c.get("rank", "–")),
-                Text(
-                    "leaks" if cam["gate_failures"] else "ok",
-                    style="red" if cam["gate_failures"] else "green",
-                ),
-            )
-        ui.human.print(top)
-    if summary.get("next_step"):
-        ui.human.print(Text(f"next: {summary['next_step']}"))
-
-
-def _recall_cell(record: dict) -> str:
-    """Recall at the middle threshold, or why there is none."""
-    util = record.get("utility")
-    if not util:
-        return "–"
-    if util["reason"]:
-        return "0% (no SIFT)" if not util["descriptors"] else "0%"
-    return f"{kept_recall(record):.0%}"
-
-
-def _print_compare(ui: Ui, summary: dict) -> None:
-    """Variants side by side with deltas, ranked by leak removed."""
-    if not ui.tables:
-        return
-    table = Table(title=Text(f"sfmaudit compare — {_safe(summary['map']['source'])}"))
-    cols = (
-        "rank",
-        "variant",
-        "attack",
-        "mean leak [CI]",
-        "Δ leak",
-        "mean SSIM",
-        "Δ SSIM",
-        "re-id top-1",
-        "recall",
-        "verdict",
-    )
-    for col in cols:
-        table.add_column(
-            col, justify="left" if col in ("variant", "attack", "verdict") else "right"
-        )
-    records = summary["variants"]
-    order = [
-        records[0],
-        *sorted((r for r in records[1:] if r["rank"]), key=lambda r: r["rank"]),
-        *(r for r in records[1:] if not r["rank"]),
-    ]
-    for i, r in enumerate(order):
-        agg, delta = r["aggregate"], r["delta"]
-        reid = r["leak"].get("reid")
-        table.add_row(
-            "base" if i == 0 else str(r["rank"] or "–"),
-            Text(_safe(r["label"])),
-            f"{r['attack']} {r['variant']}",
-            _ci(r["leak"]["ssim"]),
-            "" if i == 0 else _signed(delta.get("leak")),
-            _metric(agg["mean"].get("ssim")),
-            "" if i == 0 else _signed(delta["ssim"]),
-            "–" if not reid else f"{reid['top1']:.0%}",
-            _recall_cell(r),
-            Text(r["verdict"], style={"leak": "red", "pass": "green"}.get(r["verdict"], "yellow")),
-        )
-    ui.human.print(table)
-    if summary.get("next_step"):
-        ui.human.print(Text(f"next: {summary['next_step']}"))
-
-
-def _signed(value: float | None) -> str:
-    """Delta cell text."""
-    return "–" if value is None else f"{value:+.3f}"
-
-
 # ---------------------------------------------------------------- shared pipeline
 
 
@@ -707,7 +446,7 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     """
     spec = _strip_spec(opts["strip_items"], opts["keep"], opts["seed"])
     ui, summary = _execute(ctx, map_spec, opts, [spec], compare=False)
-    _print_scan(ui, summary)
+    print_scan(ui, summary)
     detail = "; ".join(summary["triggered"]) or (
         "no threshold crossed" if summary["verdict"] == "pass" else "nothing measured"
     )
@@ -812,7 +551,7 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
         raise click.UsageError("--require-recall needs the utility measure (drop --no-utility)")
     ui, summary = _execute(ctx, map_spec, opts, [None, *specs], compare=True)
     records = summary["variants"]
-    _print_compare(ui, summary)
+    print_compare(ui, summary)
     base = records[0]
     if base["verdict"] == "unscored":
         status, detail, code = "unscored", "nothing measured", EXIT_UNSCORED
