@@ -147,7 +147,7 @@ def scan_view(
     view: View,
     attack: Attack | tuple[Attack, ...],
     size: int,
-    photo: np.ndarray | None,
+    photo: np.ndarray | Target | None,
     note: str | None,
     thumb: int = THUMB,
     progress: Callable[[str], None] | None = None,
@@ -169,6 +169,9 @@ def scan_view(
         return CameraResult(view, 0, 0, None, view.note, {})
     attacks = attack if isinstance(attack, tuple) else (attack,)
     main = attacks[0]
+    # A view's photo statistics serve every variant: callers may pass them prepared.
+    target = photo if isinstance(photo, Target) or photo is None else Target.of(photo)
+    photo = None if target is None else target.image
     step = progress or (lambda stage: None)
     timings: dict[str, float] = {}
     memo = {} if memo is None else memo
@@ -188,7 +191,6 @@ def scan_view(
     result.attack_used = main.kind
     if photo is not None:
         start = time.perf_counter()
-        target = Target.of(photo)
         images = {main.name: image}
         if key not in memo:
             memo[key] = (image, score(image, target))
@@ -303,6 +305,7 @@ def scan_one_view(
 ) -> list[CameraResult]:
     """Every variant's result at one view (the photo read once, reconstructions shared)."""
     photo, note, photo_s = load_view_photo(view, plan.size)
+    target = None if photo is None else Target.of(photo)  # once per view, not per variant
     memo: Memo = {}  # variants holding the same points share their reconstructions
     out = []
     for variant in plan.variants:
@@ -311,7 +314,7 @@ def scan_one_view(
             view,
             variant.attacks,
             plan.size,
-            photo,
+            target,
             note,
             thumb,
             progress,
