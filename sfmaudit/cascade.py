@@ -193,18 +193,21 @@ def ort_session(path: Path, threads: int) -> onnxruntime.InferenceSession:
         raise InputError(path, f"onnxruntime cannot load the model: {e}") from None
 
 
+def verified_session(path: Path, sha256: str, threads: int, what: str = "model"):
+    """`ort_session` of `path` once the file is there and matches the manifest's sha256."""
+    if not path.is_file():
+        raise InputError(path, f"{what} file listed in the manifest is missing")
+    actual = sha256_file(path)
+    if actual != sha256:
+        raise InputError(path, f"sha256 mismatch: manifest says {sha256}, file is {actual}")
+    return ort_session(path, threads)
+
+
 class Network:
     """One ONNX model in one onnxruntime session, checked against the manifest's sha256."""
 
     def __init__(self, entry: ModelEntry, threads: int = 0):
-        if not entry.path.is_file():
-            raise InputError(entry.path, "model file listed in the manifest is missing")
-        actual = sha256_file(entry.path)
-        if actual != entry.sha256:
-            raise InputError(
-                entry.path, f"sha256 mismatch: manifest says {entry.sha256}, file is {actual}"
-            )
-        self.session = ort_session(entry.path, threads)
+        self.session = verified_session(entry.path, entry.sha256, threads)
         self.entry = entry
         self.inputs = [i.name for i in self.session.get_inputs()]
         outputs = [o.name for o in self.session.get_outputs()]

@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cascade import MANIFEST, default_models_dir, ort_session, sha256_file
+from .cascade import MANIFEST, default_models_dir, verified_session
 from .errors import InputError
 from .scores import read_bgr
 from .sfmmap import SfmMap
@@ -118,15 +118,7 @@ class ReidNet:
 
     def __init__(self, models_dir: Path | None = None, threads: int = 1):
         self.entry = load_reid_entry(models_dir)
-        path = self.entry.path
-        if not path.is_file():
-            raise InputError(path, "reid model file listed in the manifest is missing")
-        actual = sha256_file(path)
-        if actual != self.entry.sha256:
-            raise InputError(
-                path, f"sha256 mismatch: manifest says {self.entry.sha256}, file is {actual}"
-            )
-        self.session = ort_session(path, threads)
+        self.session = verified_session(self.entry.path, self.entry.sha256, threads, "reid model")
         self.input = self.session.get_inputs()[0].name
         self.output = self.session.get_outputs()[0].name
         self._check_shapes()
@@ -182,7 +174,7 @@ def reid_rank(
 
 def covisible_hits(sfm: SfmMap, image_id: int, share: float = COVISIBLE_SHARE) -> set[int]:
     """Image ids (`image_id` included) observing at least `share` of the points it observes."""
-    point_of = np.repeat(np.arange(sfm.num_points), sfm.track_lengths)
+    point_of = sfm.element_point
     seen = np.zeros(sfm.num_points, bool)
     seen[point_of[sfm.track_image_ids == image_id]] = True
     total = int(seen.sum())

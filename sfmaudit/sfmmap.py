@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -66,6 +67,12 @@ class SfmMap:
     def track_lengths(self) -> np.ndarray:
         """Observations per point."""
         return np.diff(self.track_offsets)
+
+    @cached_property
+    def element_point(self) -> np.ndarray:
+        """Point index of every track element (computed once per map: re-identification and
+        localisation ask for it at every camera)."""
+        return np.repeat(np.arange(self.num_points), self.track_lengths)
 
     @property
     def attributes(self) -> tuple[str, ...]:

@@ -284,7 +284,7 @@ def held_out_points(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points still seen twice without `image_id`, and (image_id, point2D_idx) of one other view."""
     if element_point is None:
-        element_point = np.repeat(np.arange(sfm.num_points), sfm.track_lengths)
+        element_point = sfm.element_point
     others = np.flatnonzero(sfm.track_image_ids != image_id)
     counts = np.bincount(element_point[others], minlength=sfm.num_points)
     points = np.flatnonzero(counts >= 2)
@@ -615,7 +615,7 @@ def evaluate_utility(
     reason = _unusable(sfm, descriptors)
     results = []
     extract = []
-    element_point = np.repeat(np.arange(sfm.num_points), sfm.track_lengths)
+    element_point = sfm.element_point
     for query in queries:
         if reason is not None:
             results.append(QueryResult(query.image_id, query.name, 0, 0, 0, 0, None, None, 0.0))

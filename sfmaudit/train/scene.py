@@ -24,10 +24,10 @@ class TrainScene:
     sfm: SfmMap
     track_descriptors: np.ndarray  # (E, 128) uint8, aligned with sfm.track_image_ids
 
-    @cached_property
+    @property
     def element_point(self) -> np.ndarray:
         """Point index of every track element."""
-        return np.repeat(np.arange(self.sfm.num_points), self.sfm.track_lengths)
+        return self.sfm.element_point
 
     def observed(self, image_id: int) -> np.ndarray:
         """(N,) bool: points whose track contains `image_id`."""
