@@ -50,10 +50,13 @@ from sfmaudit.cascade import (  # noqa: E402
 )
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.gate import aggregate, finite  # noqa: E402
+from sfmaudit.keypoints import ArrayKeypoints  # noqa: E402
+from sfmaudit.patches import PatchAttack, PatchDecoder, load_decoder_entry  # noqa: E402
 from sfmaudit.render import render  # noqa: E402
 from sfmaudit.scan import CameraResult, load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import SfmMap, choose_track_elements  # noqa: E402
 from sfmaudit.strip import StripSpec, strip  # noqa: E402
+from sfmaudit.train.keypoints import find_keypoint_set, load_keypoint_set  # noqa: E402
 from sfmaudit.train.samples import OCCLUDED, VISIBLE, SampleSpec, visibility_labels  # noqa: E402
 from sfmaudit.train.scene import TrainScene, load_scene  # noqa: E402
 from sfmaudit.viewpoints import View, plan_views  # noqa: E402
@@ -113,10 +116,20 @@ def attack_map(scene: TrainScene, seed: int) -> SfmMap:
     return replace(scene.sfm, descriptors=scene.track_descriptors[chosen])
 
 
+def scene_keypoints(cache_dir: Path, scene: TrainScene) -> ArrayKeypoints | None:
+    """Every keypoint (shape and descriptor) of the scene's photos, as a database would ship."""
+    path = find_keypoint_set(cache_dir, scene.name)
+    if path is None:
+        return None
+    by_name = load_keypoint_set(path)
+    found = {i: by_name.get(im.name) for i, im in scene.sfm.images.items()}
+    return ArrayKeypoints({i: k for i, k in found.items() if k is not None})
+
+
 def load_case(cache_dir: Path, name: str, size: int, max_images: int, seed: int) -> Case:
     """Scene `name` from the build cache, with up to `max_images` cameras that have photos."""
     scene = load_scene(cache_dir / name)
-    sfm = attack_map(scene, seed)
+    sfm = replace(attack_map(scene, seed), keypoints=scene_keypoints(cache_dir, scene))
     # Spread over the images that can be scored, exactly as `scan --max-cameras` spreads.
     with_photo = {i: im for i, im in sfm.images.items() if sfm.photo_path(im)}
     planned, _ = plan_views(replace(sfm, images=with_photo), max_images, 0, seed, size)
@@ -306,6 +319,64 @@ class Bench:
     def table4(self) -> list[dict]:
         """Every method x input x fraction."""
         return [self.row(m, a, f) for m in METHODS for a in VARIANTS for f in FRACTIONS]
+
+    def release(self) -> list[dict]:
+        """z+D and z+D+C in both settings: the paper's cascade, the release's patches, the
+        stronger of the two per camera (what the audit reports), and `--strip keypoints`."""
+        entry = load_decoder_entry(self.models_dir)
+        decoder = PatchDecoder(entry, max(1, self.sessions.threads)) if entry else None
+        rows = []
+        for attrs in (("z", "D"), ("z", "D", "C")):
+            attack, note = build_attack(
+                "cascade",
+                attrs,
+                None,
+                self.manifest,
+                self.sessions,
+                self.size,
+                self.models_dir,
+                self.cases[0].maps[1.0] if self.cases else None,
+            )
+            if decoder is None:
+                note = note or f"no descriptor decoder in {self.models_dir}"
+            per: dict[str, list[tuple[str, CameraResult]]] = {
+                "paper": [],
+                "release": [],
+                "stronger": [],
+                "strip keypoints": [],
+            }
+            if attack is not None and decoder is not None:
+                patch = PatchAttack(attrs, decoder, attack.name)
+                for case in self.cases:
+                    sfm = case.maps[1.0]
+                    if sfm.keypoints is None:
+                        note = f"no keypoint set for {case.scene.name} (train keypoints)"
+                        continue
+                    for view, photo in zip(case.views, case.photos, strict=True):
+                        r = scan_view(
+                            sfm,
+                            view,
+                            attack,
+                            self.size,
+                            photo,
+                            None,
+                            thumb=THUMB,
+                            floor=False,
+                            patches=(patch,),
+                        )
+                        by = {c.name: c.scores for c in r.candidates}
+                        name = case.scene.name
+                        if patch.name not in by:
+                            continue
+                        per["paper"].append((name, replace(r, scores=by[attack.name])))
+                        per["release"].append((name, replace(r, scores=by[patch.name])))
+                        per["stronger"].append((name, r))
+                        per["strip keypoints"].append((name, replace(r, scores=by[attack.name])))
+            for setting, results in per.items():
+                row = quality_row(setting, attrs, 1.0, None, attack, note, results)
+                row["setting"] = setting
+                rows.append(row)
+        return rows
 
     def table3(self) -> list[dict]:
         """CoarseNet z+D+C on all points, for each visibility step."""
@@ -647,6 +718,7 @@ def measure(
         "by_scene": by_scene(table4),
         "table2": bench.table2(),
         "table3": bench.table3(),
+        "release": bench.release(),
         "reference": {
             "source": PAPER_SOURCE,
             "rows": {v: {"mae": m, "ssim": s} for v, (m, s) in PAPER.items()},
@@ -778,6 +850,15 @@ def _table2_lines(doc: dict) -> list[str]:
     return table(head, rows)
 
 
+def _release_lines(doc: dict) -> list[str]:
+    """Both settings for z+D and z+D+C."""
+    rows = []
+    for r in doc.get("release", []):
+        name = r["setting"] + ("" if r["measured"] and r["cameras"] else f" ({r['note']})")
+        rows.append([name, plus(r["variant"]), str(r["cameras"]), num(r["mae"]), num(r["ssim"])])
+    return table(["setting", "input", "cameras", "MAE", "SSIM"], rows)
+
+
 def _table3_lines(doc: dict) -> list[str]:
     """Table 3: CoarseNet z+D+C under each visibility step."""
     rows = []
@@ -887,6 +968,19 @@ def markdown(doc: dict) -> str:
         "trained far longer, so this is a reference, not a like-for-like comparison.",
         "",
         *_paper_lines(doc),
+        "",
+        "## Paper setting against release setting (100 % of the points)",
+        "",
+        "Paper: one random track element's descriptor per point, no keypoint geometry (the "
+        "cascade). Release: at each registered camera, every keypoint the database ships for "
+        "that image (position, affine shape, descriptor; matched or not), each descriptor "
+        "decoded into its patch (`models/decoder.onnx`) and pasted through its shape over "
+        "the cascade's reconstruction (`sfmaudit/patches.py`). Stronger: the better of the "
+        "two per camera by SSIM, which is what `scan` reports. `--strip keypoints` removes "
+        "the shapes and unmatched keypoints, leaving the paper setting. Keypoints here are "
+        "`sfmaudit train keypoints`' COLMAP SIFT of each photo, as a database holds them.",
+        "",
+        *_release_lines(doc),
         "",
         "## Table 2: visibility on SfM-labelled points",
         "",

@@ -113,7 +113,7 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     "--strip",
     "items",
     multiple=True,
-    help="color, sift or keep=<fraction>; repeat or comma-separate to compose.",
+    help="color, sift, keypoints or keep=<fraction>; repeat or comma-separate to compose.",
 )
 @click.option("--keep", type=float, default=1.0, help="Fraction of points to keep (seeded).")
 @click.option("--force", is_flag=True, help="Replace OUT if it holds an earlier stripped model.")
@@ -126,7 +126,9 @@ def strip_cmd(map_spec, out, database, images, seed, items, keep, force):
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--strip") from None
     if spec.label == "unstripped":
-        raise click.UsageError("nothing to strip: give --strip color|sift|keep=F or --keep F < 1")
+        raise click.UsageError(
+            "nothing to strip: give --strip color|sift|keypoints|keep=F or --keep F < 1"
+        )
     with open_source(map_spec, database, images) as source:
         sfm = load_map(source, seed)
         write_stripped(sfm, spec, out, force)

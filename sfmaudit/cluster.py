@@ -27,7 +27,8 @@ import numpy as np
 
 from .cascade import DEFAULT_MODELS, MANIFEST, SessionCache, default_models_dir
 from .errors import InputError
-from .plan import Gate, ScanOptions, ScanPlan, variant
+from .keypoints import ArrayKeypoints
+from .plan import Gate, ScanOptions, ScanPlan, open_decoder, variant
 from .reid import ReidNet
 from .reidentify import Gallery
 from .scan import THUMB, CameraResult, scan_one_view
@@ -101,8 +102,19 @@ def _models(plan: ScanPlan, options: ScanOptions) -> Models:
     }
     if plan.gallery is not None:
         used.add(plan.gallery.net.entry.path.name)
+    used |= {p.decoder.entry.path.name for v in plan.variants for p in v.patches}
     files = {name: (folder / name).read_bytes() for name in sorted(used)}
     return Models(None, {MANIFEST: manifest.read_bytes(), **files})
+
+
+def _shipped_keypoints(plan: ScanPlan) -> ArrayKeypoints | None:
+    """The scanned views' keypoints in memory: workers cannot read the driver's database."""
+    source = plan.sfm.keypoints
+    if source is None or not any(v.patches for v in plan.variants):
+        return None
+    ids = sorted({v.image_id for v in plan.views if v.image_id is not None})
+    found = {i: source.read(plan.sfm, i) for i in ids}
+    return ArrayKeypoints({i: k for i, k in found.items() if k is not None})
 
 
 def make_payload(plan: ScanPlan, options: ScanOptions) -> Payload:
@@ -113,7 +125,7 @@ def make_payload(plan: ScanPlan, options: ScanOptions) -> Payload:
     }
     gallery = plan.gallery
     return Payload(
-        sfm=replace(plan.sfm, source=None, images=images),
+        sfm=replace(plan.sfm, source=None, images=images, keypoints=_shipped_keypoints(plan)),
         specs=tuple(v.spec for v in plan.variants),
         options=replace(options, threads=1, models_dir=None),
         gate=plan.gate,
@@ -129,7 +141,8 @@ def rebuild_plan(payload: Payload, scratch: Path) -> ScanPlan:
     models_dir = payload.models.materialise(scratch / "models")
     options = replace(payload.options, models_dir=models_dir)
     cache = SessionCache(1)
-    variants = tuple(variant(payload.sfm, spec, options, cache) for spec in payload.specs)
+    decoder = open_decoder(options) if payload.sfm.keypoints is not None else None
+    variants = tuple(variant(payload.sfm, spec, options, cache, decoder) for spec in payload.specs)
     gallery = None
     if payload.gallery_ids is not None and payload.gallery_embeddings is not None:
         net = ReidNet(models_dir, threads=1)

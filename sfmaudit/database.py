@@ -171,12 +171,14 @@ def copy_database(
     dst: Path,
     drop_descriptors: bool = False,
     keep_rows: dict[int, np.ndarray] | None = None,
+    drop_shapes: bool = False,
 ) -> None:
     """Copy database `src` to the new file `dst`, schema untouched, descriptors optional.
 
     `keep_rows` (database image_id -> keypoint indices) zeroes every other descriptor row:
     a subsampled map must not ship the appearance of the keypoints it dropped. Rows are
-    zeroed, not deleted, so keypoint indices stay valid.
+    zeroed, not deleted, so keypoint indices stay valid. `drop_shapes` keeps only each
+    keypoint's position (2 columns), which COLMAP reads as a keypoint of unit shape.
     """
     with connect_readonly(src) as conn:
         out = sqlite3.connect(dst)
@@ -187,7 +189,9 @@ def copy_database(
                 out.execute("DELETE FROM descriptors")
             elif keep_rows is not None:
                 _zero_rows(out, keep_rows)
-            if drop_descriptors or keep_rows is not None:
+            if drop_shapes:
+                _positions_only(out)
+            if drop_descriptors or keep_rows is not None or drop_shapes:
                 out.commit()
                 out.execute("VACUUM")  # freed pages would otherwise still hold the descriptors
         finally:
@@ -208,6 +212,19 @@ def _zero_rows(conn: sqlite3.Connection, keep_rows: dict[int, np.ndarray]) -> No
         table[~mask] = 0
         conn.execute(
             "UPDATE descriptors SET data = ? WHERE image_id = ?", (table.tobytes(), image_id)
+        )
+
+
+def _positions_only(conn: sqlite3.Connection) -> None:
+    """Rewrite every keypoints row as its first two columns (x, y): no scale, no orientation."""
+    for image_id, rows, cols, data in conn.execute(
+        "SELECT image_id, rows, cols, data FROM keypoints"
+    ).fetchall():
+        if not rows or not cols or cols <= 2 or data is None or len(data) != rows * cols * 4:
+            continue
+        xy = np.frombuffer(data, np.float32).reshape(rows, cols)[:, :2].copy()
+        conn.execute(
+            "UPDATE keypoints SET cols = 2, data = ? WHERE image_id = ?", (xy.tobytes(), image_id)
         )
 
 
@@ -287,3 +304,12 @@ def read_keypoints(path: Path, image_ids: set[int]) -> dict[int, np.ndarray]:
                     )
                 out[int(image_id)] = np.frombuffer(blob, np.float32).reshape(rows, cols)
     return out
+
+
+def keypoint_columns(path: Path) -> int:
+    """Columns of the first non-empty keypoints row (2: x, y; 4 or 6: with shape), 0 if none."""
+    with connect_readonly(path) as conn:
+        if "keypoints" not in _tables(conn):
+            return 0
+        row = conn.execute("SELECT cols FROM keypoints WHERE rows > 0 LIMIT 1").fetchone()
+    return int(row[0]) if row and row[0] is not None else 0

@@ -16,6 +16,7 @@ from .attack import VISIB_THRESHOLD, Attack, make_attack
 from .cascade import SessionCache, default_models_dir, load_manifest, parse_attrs
 from .gate import DEFAULT_FAIL_ON, Threshold, parse_gate
 from .leak import mean_colour
+from .patches import PatchAttack, PatchDecoder, load_decoder_entry
 from .reidentify import Gallery, open_gallery
 from .sfmmap import SfmMap
 from .strip import StripSpec, strip
@@ -69,6 +70,7 @@ class Variant:
     sfm: SfmMap
     attack: Attack
     subsets: tuple[Attack, ...] = ()  # attacks that ignore some of the variant's attributes
+    patches: tuple[PatchAttack, ...] = ()  # the release setting: decoded keypoint patches
 
     @property
     def attacks(self) -> tuple[Attack, ...]:
@@ -87,8 +89,11 @@ class Variant:
 
     def holds(self, other: Variant) -> bool:
         """Whether an attacker of this variant has everything `other` has (so can run it)."""
-        return self.points_key >= other.points_key and set(other.attack.attrs) <= set(
-            self.attack.attrs
+        keypoints = other.sfm.keypoints is None or self.sfm.keypoints is not None
+        return (
+            keypoints
+            and self.points_key >= other.points_key
+            and set(other.attack.attrs) <= set(self.attack.attrs)
         )
 
 
@@ -135,7 +140,30 @@ def attribute_subsets(attrs: tuple[str, ...]) -> list[tuple[str, ...]]:
     return subsets
 
 
-def variant(sfm: SfmMap, spec: StripSpec | None, options: ScanOptions, cache: SessionCache):
+def patch_attacks(
+    target: SfmMap, attack: Attack, subsets: tuple[Attack, ...], decoder: PatchDecoder | None
+) -> tuple[PatchAttack, ...]:
+    """The release-setting attacks a variant allows: with and without colour, when it has both."""
+    if decoder is None or target.keypoints is None or "D" not in attack.attrs:
+        return ()
+    cascades = {a.attrs: a.name for a in (attack, *subsets) if a.cascade is not None}
+    wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(attack.attrs)]
+    return tuple(PatchAttack(a, decoder, cascades.get(a)) for a in wanted)
+
+
+def open_decoder(options: ScanOptions) -> PatchDecoder | None:
+    """The installed descriptor decoder, or None (the release setting is then not attacked)."""
+    entry = load_decoder_entry(options.models_dir or default_models_dir())
+    return None if entry is None else PatchDecoder(entry, max(1, options.threads))
+
+
+def variant(
+    sfm: SfmMap,
+    spec: StripSpec | None,
+    options: ScanOptions,
+    cache: SessionCache,
+    decoder: PatchDecoder | None = None,
+):
     """The map stripped by `spec`, the attack on what it keeps, and on each subset of that."""
     target = strip(sfm, spec) if spec else sfm
     attrs = parse_attrs(options.attrs, target.attributes) if options.attrs else None
@@ -145,7 +173,9 @@ def variant(sfm: SfmMap, spec: StripSpec | None, options: ScanOptions, cache: Se
         found = [_attack(target, sub, options, cache) for sub in attribute_subsets(attack.attrs)]
         # A subset without a model would only repeat the interpolation floor.
         subsets = tuple(a for a in found if a.cascade is not None)
-    return Variant(spec.label if spec else "unstripped", spec, target, attack, subsets)
+    patches = patch_attacks(target, attack, subsets, decoder)
+    label = spec.label if spec else "unstripped"
+    return Variant(label, spec, target, attack, subsets, patches)
 
 
 def _population(sfm: SfmMap) -> int:
@@ -170,7 +200,8 @@ def build_plan(
     Raises ValueError for `--attrs` the map does not have, InputError for bad models.
     """
     cache = cache or SessionCache(options.threads)
-    variants = tuple(variant(sfm, spec, options, cache) for spec in specs)
+    decoder = open_decoder(options) if sfm.keypoints is not None else None
+    variants = tuple(variant(sfm, spec, options, cache, decoder) for spec in specs)
     views, notes = plan_views(
         sfm,
         options.max_cameras,

@@ -26,9 +26,10 @@ from .leak import (
     reference_candidates,
     reference_of,
 )
+from .patches import PatchAttack
 from .plan import ScanPlan
 from .reidentify import identify
-from .render import FeatureMap, render
+from .render import Crop, FeatureMap, render
 from .scores import Scores, Target, load_photo, score
 from .sfmmap import SfmMap
 from .viewpoints import View
@@ -155,6 +156,7 @@ def scan_view(
     colour: np.ndarray | None = None,
     memo: Memo | None = None,
     points_key: object = 1.0,
+    patches: tuple[PatchAttack, ...] = (),
 ) -> CameraResult:
     """Render, attack and score one viewpoint.
 
@@ -164,6 +166,8 @@ def scan_view(
     (highest SSIM) is reported; every guess, and the no-information references (flat grey,
     flat `colour`), go into the camera's leak score. `memo` shares reconstructions between
     variants that hold the same points (`points_key`) and attack them the same way.
+    `patches` are the release-setting attacks: at a registered camera whose keypoint shapes
+    the map ships, its own decoded keypoints pasted over the named base reconstruction.
     """
     if view.kind == "unusable":  # a camera that cannot project is never rendered
         return CameraResult(view, 0, 0, None, view.note, {})
@@ -211,6 +215,13 @@ def scan_view(
             candidates.append(Candidate(sub.name, "attack", memo[sub_key][1]))
         if len(attacks) > 1:
             timings["subsets_s"] = time.perf_counter() - start
+        if patches and view.image_id is not None and sfm.keypoints is not None:
+            start = time.perf_counter()
+            release = _release_candidates(
+                sfm, view, patches, fm, images, report, target, memo, points_key, timings
+            )
+            candidates += release
+            timings["patches_s"] = time.perf_counter() - start
         candidates += reference_candidates(target, colour)
         best = max((c for c in candidates if c.kind == "attack"), key=lambda c: c.scores.ssim)
         image = images[best.name]
@@ -224,8 +235,55 @@ def scan_view(
     return result
 
 
+def _release_candidates(
+    sfm: SfmMap,
+    view: View,
+    patches: tuple[PatchAttack, ...],
+    fm: FeatureMap,
+    images: dict[str, np.ndarray],
+    report: Crop,
+    target: Target,
+    memo: Memo,
+    points_key: object,
+    timings: dict[str, float],
+) -> list[Candidate]:
+    """The release-setting attacks at a registered camera (none if it ships no keypoints)."""
+    keypoints = sfm.keypoints.read(sfm, view.image_id)
+    if keypoints is None or not len(keypoints):
+        return []
+    decoded = None
+    out = []
+    for patch in patches:
+        key = (points_key, patch.key)
+        if key not in memo:
+            if decoded is None:  # every patch attack pastes the same decoded patches
+                start = time.perf_counter()
+                decoded = patch.decoder(keypoints.descriptors)
+                timings["decode_s"] = time.perf_counter() - start
+            base = _patch_base(patch, images, fm, report)
+            image = patch.reconstruct(base, report, keypoints, decoded, timings)
+            memo[key] = (image, score(image, target))
+        images[patch.name] = memo[key][0]
+        out.append(Candidate(patch.name, "attack", memo[key][1]))
+    return out
+
+
+def _patch_base(
+    patch: PatchAttack, images: dict[str, np.ndarray], fm: FeatureMap, report: Crop
+) -> np.ndarray:
+    """What the patches are pasted on: the named cascade's image, else interpolation or grey."""
+    if patch.base in images:
+        return images[patch.base]
+    shape = (report.out_h, report.out_w, 3)
+    if "C" in patch.attrs and fm.rgb is not None:
+        if "interpolation" not in images:
+            images["interpolation"] = _to_size(interpolate_colours(fm, visib_sparse(fm)), shape)
+        return images["interpolation"]
+    return np.full(shape, GREY, np.float32)
+
+
 def _kind(name: str) -> str:
-    """'cascade' or 'interpolation' from a candidate's name (e.g. 'cascade zD')."""
+    """'cascade', 'interpolation' or 'patches' from a candidate's name (e.g. 'cascade zD')."""
     return name.split()[0]
 
 
@@ -321,6 +379,7 @@ def scan_one_view(
             colour=variant.colour,
             memo=memo,
             points_key=variant.points_key,
+            patches=variant.patches,
         )
         if photo_s:
             result.timings["photo_s"] = photo_s

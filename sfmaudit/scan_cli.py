@@ -420,7 +420,8 @@ def _strip_spec(items: tuple[str, ...], keep: float, seed: int) -> StripSpec | N
     "strip_items",
     multiple=True,
     metavar="WHAT",
-    help="Scan the map as it would ship without: color, sift, keep=<fraction> "
+    help="Scan the map as it would ship without: color, sift, keypoints (their shapes and "
+    "the unmatched ones), keep=<fraction> "
     "(repeat or comma-separate to compose).",
 )
 @click.option(
@@ -491,7 +492,7 @@ def _variant_specs(items: tuple[str, ...], keeps: tuple[float, ...], seed: int) 
     "strip_items",
     multiple=True,
     metavar="WHAT",
-    help="One what-if variant per use: color, sift, keep=<fraction>, or a comma list "
+    help="One what-if variant per use: color, sift, keypoints, keep=<fraction>, or a comma list "
     "of them stripped together (e.g. color,sift).",
 )
 @click.option(

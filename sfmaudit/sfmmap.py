@@ -14,6 +14,7 @@ import pycolmap
 from . import database as db
 from .colmap_io import ColmapModel, PointArrays, check_tracks, read_model, read_points3D
 from .errors import InputError, shorten
+from .keypoints import ArrayKeypoints, DatabaseKeypoints, database_keypoints
 
 if TYPE_CHECKING:
     from .source import MapSource
@@ -57,6 +58,8 @@ class SfmMap:
     source: MapSource | None = None
     notes: tuple[str, ...] = field(default=())
     mean_reprojection_error: float | None = None  # pixels, over the points as loaded
+    # Each image's keypoint shapes and descriptors (the database's), None when not shipped.
+    keypoints: DatabaseKeypoints | ArrayKeypoints | None = None
 
     @property
     def num_points(self) -> int:
@@ -256,7 +259,7 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
     check_tracks(model.path("points3D"), points, model.images)
     images = _images(model)
     notes = []
-    descriptors = None
+    descriptors = keypoints = None
     if source.database is None:
         notes.append("no database.db: the map has no descriptors")
     else:
@@ -264,6 +267,9 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
         unusable = frozenset(i for i, im in images.items() if im.problem)
         descriptors, note = _descriptors(source.database, points, names, seed, unusable)
         notes += [note] if note else []
+        if descriptors is not None:
+            usable = {i: n for i, n in names.items() if i not in unusable}
+            keypoints = database_keypoints(source.database, usable)
     rgb = points.rgb if _has_colour(points.rgb) else None
     if rgb is None:
         notes.append("all points share one colour: the map carries no colour")
@@ -280,6 +286,7 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
         source=source,
         notes=tuple(notes),
         mean_reprojection_error=float(np.mean(points.error)),
+        keypoints=keypoints,
     )
 
 
@@ -312,6 +319,7 @@ def map_facts(sfm: SfmMap) -> dict:
         "attributes": {
             "color": sfm.rgb is not None,
             "descriptors": sfm.descriptors is not None,
+            "keypoint_shapes": sfm.keypoints is not None,
             "photos": photos,
         },
         "track_length": {

@@ -14,44 +14,54 @@ from .colmap_io import read_reconstruction
 from .errors import InputError
 from .sfmmap import SfmMap
 
-STRIPPABLE = ("color", "sift")
+STRIPPABLE = ("color", "sift", "keypoints")
 
 
 @dataclass(frozen=True)
 class StripSpec:
-    """What to remove: colour, descriptors, and the fraction of points to keep."""
+    """What to remove: colour, descriptors, keypoint shapes, and the fraction of points to keep.
+
+    `keypoints` removes what the release setting of the attack reads beyond the paper's: the
+    database's keypoint shapes (scale, orientation) and every keypoint no 3D point observes.
+    """
 
     color: bool = False
     sift: bool = False
     keep: float = 1.0
     seed: int = 0
+    keypoints: bool = False
 
     @classmethod
     def parse(
         cls, items: tuple[str, ...] | list[str], keep: float = 1.0, seed: int = 0
     ) -> StripSpec:
         """Parse `--strip color --strip sift --strip keep=0.5` style items (comma lists too)."""
-        color = sift = False
+        color = sift = keypoints = False
         for item in (part.strip() for raw in items for part in raw.split(",")):
             if item == "color" or item == "colour":
                 color = True
             elif item in ("sift", "descriptors"):
                 sift = True
+            elif item in ("keypoints", "geometry"):
+                keypoints = True
             elif item.startswith("keep="):
                 try:
                     keep *= float(item[5:])
                 except ValueError:
                     raise ValueError(f"bad keep fraction in '{item}'") from None
             elif item:
-                raise ValueError(f"unknown strip '{item}' (use color, sift or keep=<fraction>)")
+                raise ValueError(
+                    f"unknown strip '{item}' (use color, sift, keypoints or keep=<fraction>)"
+                )
         if not 0 < keep <= 1:
             raise ValueError(f"keep fraction must be in (0, 1], got {keep:g}")
-        return cls(color=color, sift=sift, keep=keep, seed=seed)
+        return cls(color=color, sift=sift, keep=keep, seed=seed, keypoints=keypoints)
 
     @property
     def label(self) -> str:
         """Short human name, e.g. 'no color, no sift, keep 50%'."""
         parts = ["no color"] * self.color + ["no sift"] * self.sift
+        parts += ["no keypoints"] * (self.keypoints and not self.sift)
         parts += [f"keep {self.keep:.0%}"] if self.keep < 1 else []
         return ", ".join(parts) or "unstripped"
 
@@ -86,10 +96,14 @@ def strip(sfm: SfmMap, spec: StripSpec) -> SfmMap:
     out = sfm
     if spec.keep < 1:
         out = keep_points(out, subsample(out.num_points, spec.keep, spec.seed))
+        if out.keypoints is not None:  # a subsample ships only its points' observations
+            out = replace(out, keypoints=replace(out.keypoints, observed_only=True))
     if spec.color:
         out = replace(out, rgb=None)
     if spec.sift:
         out = replace(out, descriptors=None)
+    if spec.sift or spec.keypoints:
+        out = replace(out, keypoints=None)
     return out
 
 
@@ -152,12 +166,15 @@ def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False)
     try:
         (rec.write_binary if source.model_format == "bin" else rec.write_text)(str(tmp))
         if source.database is not None:
-            keep_rows = _kept_keypoints(stripped, source.database) if spec.keep < 1 else None
+            # A subsample, and a release without keypoint shapes, ship only observed keypoints.
+            observed = spec.keep < 1 or spec.keypoints
+            keep_rows = _kept_keypoints(stripped, source.database) if observed else None
             db.copy_database(
                 source.database,
                 tmp / "database.db",
                 drop_descriptors=spec.sift,
                 keep_rows=keep_rows,
+                drop_shapes=spec.keypoints,
             )
         old = None
         if out.exists():

@@ -300,14 +300,21 @@ def fit(cache_dir: Path, run_dir: Path, **o) -> None:
 )
 @click.option("--out", type=DIR, default=Path("models"), show_default=True)
 @click.option("--variants", help="Shared nets: comma-separated variant keys (default: all).")
-def export_cmd(checkpoints, out, variants):
+@click.option(
+    "--weights",
+    type=click.Choice(["fp16", "fp32"]),
+    default="fp16",
+    show_default=True,
+    help="How weights are stored (compute is fp32 either way).",
+)
+def export_cmd(checkpoints, out, variants, weights):
     """Write ONNX files + models/manifest.json; each is checked against torch (onnxruntime)."""
     from .export import PARITY_TOL, export_checkpoint
 
     keys = tuple(v for v in (variants or "").split(",") if v) or None
     for ckpt in checkpoints:
         try:
-            entries = export_checkpoint(ckpt, out, keys)
+            entries = export_checkpoint(ckpt, out, keys, weights)
         except ValueError as e:
             raise click.UsageError(str(e)) from None
         for e in entries:
@@ -331,3 +338,63 @@ def compact(checkpoint: Path, out: Path) -> None:
 
     compact_checkpoint(checkpoint, out)
     click.echo(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
+
+
+@train.command()
+@click.argument("cache_dir", type=DIR)
+@click.argument(
+    "folders",
+    nargs=-1,
+    required=True,
+    type=click.Path(path_type=Path, exists=True, file_okay=False),
+)
+@click.option("--max-features", default=4096, show_default=True, help="SIFT per photo.")
+@click.option("--per-photo", default=512, show_default=True, help="Patches kept per photo.")
+@click.option("--seed", default=0, show_default=True)
+def keypoints(cache_dir: Path, folders, max_features: int, per_photo: int, seed: int) -> None:
+    """SIFT keypoints, descriptors and their patches of each photo folder (cached)."""
+    from .keypoints import build_keypoint_set
+
+    for folder in folders:
+        path = build_keypoint_set(
+            folder,
+            cache_dir / "_keypoints",
+            max_features=max_features,
+            per_photo=per_photo,
+            seed=seed,
+        )
+        click.echo(f"{folder}: {path}")
+
+
+@train.command()
+@click.argument("run_dir", type=DIR)
+@click.option("--train", "train_sets", required=True, help="Comma-separated keypoint .npz sets.")
+@click.option("--val", "val_sets", required=True, help="Comma-separated held-out .npz sets.")
+@click.option("--steps", default=4000, show_default=True)
+@click.option("--batch", default=4096, show_default=True)
+@click.option("--lr", default=2e-3, show_default=True)
+@click.option("--hidden", default=512, show_default=True)
+@click.option("--layers", default=3, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--threads", default=1, show_default=True)
+def decoder(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
+    """Train the descriptor decoder (descriptor -> the patch it describes)."""
+    from .decoder import DecoderConfig, fit_decoder
+
+    paths = lambda text: [Path(p) for p in _names(text)]  # noqa: E731
+    for p in paths(train_sets) + paths(val_sets):
+        if not p.is_file():
+            raise InputError(p, "no such keypoint set (run `sfmaudit train keypoints`)")
+    fit_decoder(paths(train_sets), paths(val_sets), run_dir, DecoderConfig(**o))
+
+
+@train.command(name="export-decoder")
+@click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--out", type=DIR, default=Path("models"), show_default=True)
+def export_decoder_cmd(run_dir: Path, out: Path) -> None:
+    """Export a trained descriptor decoder to OUT/decoder.onnx and the manifest."""
+    from .decoder import install_decoder
+
+    entry = install_decoder(run_dir, out)
+    diff = entry["parity_max_abs_diff"]
+    click.echo(f"{out / entry['file']}: {entry['bytes']:,} bytes, parity {diff:.2e}")

@@ -157,10 +157,23 @@ def write_manifest(models_dir: Path, entries: list[dict]) -> Path:
     return path
 
 
+def store_fp16(path: Path) -> None:
+    """Rewrite the ONNX file at `path` with fp16 weights and fp32 compute (half the bytes)."""
+    import onnx
+
+    from .export_reid import compress_weights
+
+    onnx.save(compress_weights(onnx.load(str(path)), "fp16"), str(path))
+
+
 def export_checkpoint(
-    ckpt: Path, models_dir: Path, variants: tuple[str, ...] | None = None
+    ckpt: Path, models_dir: Path, variants: tuple[str, ...] | None = None, weights: str = "fp16"
 ) -> list[dict]:
-    """Export a checkpoint (a shared net: once per variant), check parity, update the manifest."""
+    """Export a checkpoint (a shared net: once per variant), check parity, update the manifest.
+
+    `weights="fp16"` stores weights as fp16 (compacted checkpoints hold fp16 already), so the
+    four variant files of a shared net fit in `models/` beside the other nets.
+    """
     model, cfg, state = load_checkpoint(ckpt)
     if variants is None:
         variants = tuple(VARIANTS) if cfg.shared else (variant_key(cfg.attrs),)
@@ -175,9 +188,11 @@ def export_checkpoint(
         module = Exported(model, VARIANTS[variant])
         path = models_dir / f"{cfg.net}_{variant}.onnx"
         export_onnx(module, path, cfg.net)
+        if weights == "fp16":
+            store_fp16(path)
         diff = parity(module, path, cfg.net)
         if not diff <= PARITY_TOL:
             raise RuntimeError(f"{path.name}: onnxruntime differs from torch by {diff:.2e}")
-        entries.append(manifest_entry(cfg, state, variant, path, diff))
+        entries.append(manifest_entry(cfg, state, variant, path, diff) | {"weights": weights})
     write_manifest(models_dir, entries)
     return entries

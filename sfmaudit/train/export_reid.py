@@ -324,9 +324,14 @@ def _label(folder: Path) -> str:
 
 def write_reid_manifest(models_dir: Path, entry: dict) -> Path:
     """Set the "reid" object of models_dir/manifest.json, keeping everything else as it is."""
+    return write_manifest_key(models_dir, REID_KEY, entry)
+
+
+def write_manifest_key(models_dir: Path, key: str, entry: dict) -> Path:
+    """Set the top-level `key` of models_dir/manifest.json, keeping everything else as it is."""
     path = models_dir / "manifest.json"
     doc = json.loads(path.read_text()) if path.is_file() else {"format": 1, "models": []}
-    doc[REID_KEY] = entry
+    doc[key] = entry
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(path)

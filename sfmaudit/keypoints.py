@@ -1,0 +1,206 @@
+"""Keypoint geometry as COLMAP stores it, and pasting decoded patches through it.
+
+A COLMAP database keeps each keypoint's affine shape (6 columns: x, y, a11, a12, a21, a22; the
+older 4-column form: x, y, scale, orientation). The 2×2 matrix maps the descriptor's canonical
+frame (in keypoint scales) into image pixels; the descriptor decoder was trained on patches
+sampled through exactly this matrix, so pasting its output back needs nothing else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import database as db
+from .errors import InputError
+
+SUPPORT = 12.0  # patch side in keypoint scales: SIFT's 4×4 bins of 3 scales each
+PATCH = 12  # decoded patch samples per side
+
+
+def affine_frames(keypoints: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) affine shape of COLMAP keypoints with 4 or 6 columns."""
+    kp = np.asarray(keypoints, np.float64)
+    if kp.ndim != 2 or kp.shape[1] not in (4, 6):
+        raise ValueError(f"keypoints need 4 or 6 columns, got shape {kp.shape}")
+    if kp.shape[1] == 6:
+        return kp[:, 2:6].reshape(-1, 2, 2)
+    scale, angle = kp[:, 2], kp[:, 3]
+    c, s = np.cos(angle) * scale, np.sin(angle) * scale
+    return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)
+
+
+def frame_scales(frames: np.ndarray) -> np.ndarray:
+    """Isotropic scale of each frame (sqrt |det|), in pixels."""
+    return np.sqrt(np.abs(np.linalg.det(frames)))
+
+
+def to_window(xy: np.ndarray, frames: np.ndarray, crop) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoint positions (continuous, corner origin) and frames in a feature map's window."""
+    sx, sy = crop.resized_w / crop.width, crop.resized_h / crop.height
+    pos = np.column_stack([xy[:, 0] * sx - crop.x0, xy[:, 1] * sy - crop.y0])
+    flip = -1.0 if crop.flip else 1.0
+    if crop.flip:
+        pos[:, 0] = crop.out_w - pos[:, 0]
+    return pos, np.diag([flip * sx, sy]) @ frames
+
+
+def _bilinear(patches: np.ndarray, rows: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Bilinear samples of patches[rows] (N, P, P, C) at fractional (r, c), edges clamped."""
+    p = patches.shape[1]
+    r, c = np.clip(r, 0, p - 1), np.clip(c, 0, p - 1)
+    r0, c0 = np.minimum(r.astype(np.int64), p - 2), np.minimum(c.astype(np.int64), p - 2)
+    fr, fc = (r - r0)[:, None], (c - c0)[:, None]
+    flat = patches.reshape(len(patches), p * p, -1)
+    at = lambda dr, dc: flat[rows, (r0 + dr) * p + c0 + dc]  # noqa: E731
+    return (at(0, 0) * (1 - fc) + at(0, 1) * fc) * (1 - fr) + (
+        at(1, 0) * (1 - fc) + at(1, 1) * fc
+    ) * fr
+
+
+def paste_patches(
+    shape: tuple[int, int],
+    pos: np.ndarray,
+    frames: np.ndarray,
+    patches: np.ndarray,
+    *,
+    support: float = SUPPORT,
+    falloff: float = 0.25,
+    scale_power: float = 0.0,
+    max_pairs: int = 8_000_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted sum (H, W, C) of patches pasted through their frames, and the weights (H, W).
+
+    Each patch covers `support` keypoint scales; its weight is a Gaussian of `falloff`·support
+    (SIFT's own window) times scale**-scale_power, so fine keypoints can win over coarse ones.
+    """
+    h, w = shape
+    c = patches.shape[-1]
+    acc, weight = np.zeros((h * w, c), np.float64), np.zeros(h * w, np.float64)
+    if not len(pos):
+        return acc.reshape(h, w, c).astype(np.float32), weight.reshape(h, w).astype(np.float32)
+    inv = np.linalg.inv(frames)
+    half = np.abs(frames).sum(2) * support / 2  # (N, 2) bounding half-extent in x, y
+    x0 = np.clip(np.floor(pos[:, 0] - half[:, 0]), 0, w).astype(np.int64)
+    x1 = np.clip(np.ceil(pos[:, 0] + half[:, 0]), 0, w).astype(np.int64)
+    y0 = np.clip(np.floor(pos[:, 1] - half[:, 1]), 0, h).astype(np.int64)
+    y1 = np.clip(np.ceil(pos[:, 1] + half[:, 1]), 0, h).astype(np.int64)
+    bw, bh = np.maximum(x1 - x0, 0), np.maximum(y1 - y0, 0)
+    area = bw * bh
+    order = np.argsort(area)  # the largest go last, so a too-large set drops them first
+    keep = order[np.cumsum(area[order]) <= max_pairs]
+    area = area[keep]
+    k = np.repeat(keep, area)
+    local = np.arange(len(k)) - np.repeat(np.cumsum(area) - area, area)
+    px = x0[k] + local % bw[k]
+    py = y0[k] + local // bw[k]
+    d = np.stack([px + 0.5 - pos[k, 0], py + 0.5 - pos[k, 1]], 1)
+    q = np.einsum("nij,nj->ni", inv[k], d)  # canonical coordinates, in keypoint scales
+    inside = (np.abs(q) < support / 2).all(1)
+    k, px, py, q = k[inside], px[inside], py[inside], q[inside]
+    sigma = falloff * support
+    wgt = np.exp(-(q**2).sum(1) / (2 * sigma**2))
+    if scale_power:
+        wgt *= frame_scales(frames)[k] ** -scale_power
+    p = patches.shape[1]
+    grid = (q / support + 0.5) * p - 0.5  # patch sample coordinates (col, row)
+    values = _bilinear(patches.astype(np.float32), k, grid[:, 1], grid[:, 0])
+    pixel = py * w + px
+    weight += np.bincount(pixel, wgt, h * w)
+    for ch in range(c):
+        acc[:, ch] += np.bincount(pixel, values[:, ch] * wgt, h * w)
+    return acc.reshape(h, w, c).astype(np.float32), weight.reshape(h, w).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class CameraKeypoints:
+    """One image's keypoints as an attacker reads them: position, affine shape, descriptor."""
+
+    xy: np.ndarray  # (N, 2) float64, COLMAP pixels (corner origin)
+    frames: np.ndarray  # (N, 2, 2) float64
+    descriptors: np.ndarray  # (N, 128) uint8
+    rows: np.ndarray | None = None  # (N,) keypoint (point2D) indices, when aligned with the model
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    def select(self, keep: np.ndarray) -> CameraKeypoints:
+        """The keypoints at `keep` (indices or a mask)."""
+        rows = None if self.rows is None else self.rows[keep]
+        return CameraKeypoints(self.xy[keep], self.frames[keep], self.descriptors[keep], rows)
+
+    def observed(self, sfm, image_id: int) -> CameraKeypoints:
+        """Only the keypoints that the map's tracks observe in `image_id` (if aligned)."""
+        if self.rows is None:
+            return self
+        wanted = sfm.track_point2D_idxs[sfm.track_image_ids == image_id]
+        return self.select(np.isin(self.rows, wanted))
+
+
+def camera_keypoints(
+    keypoints: np.ndarray, descriptors: np.ndarray, aligned: bool = True
+) -> CameraKeypoints:
+    """CameraKeypoints of database rows (4 or 6 columns), dropping rows zeroed by a strip."""
+    shipped = descriptors.any(1)  # `strip --keep` zeroes the descriptors of dropped keypoints
+    kp = keypoints[shipped]
+    rows = np.flatnonzero(shipped) if aligned else None
+    return CameraKeypoints(
+        kp[:, :2].astype(np.float64),
+        affine_frames(kp),
+        np.ascontiguousarray(descriptors[shipped]),
+        rows,
+    )
+
+
+@dataclass(frozen=True)
+class DatabaseKeypoints:
+    """Where the release's keypoint shapes are: a COLMAP database, read one image at a time.
+
+    `observed_only`: only keypoints that the map's tracks observe (a subsampled release ships
+    no others); otherwise every keypoint the database holds, matched or not.
+    """
+
+    database: Path
+    db_ids: dict[int, int]  # map image_id -> database image_id
+    observed_only: bool = False
+
+    def read(self, sfm, image_id: int) -> CameraKeypoints | None:
+        """The keypoints of map image `image_id`, or None when the database has none."""
+        db_id = self.db_ids.get(image_id)
+        if db_id is None:
+            return None
+        kp = db.read_keypoints(self.database, {db_id}).get(db_id)
+        desc = dict(db.iter_descriptors(self.database, [db_id])).get(db_id)
+        if kp is None or desc is None or kp.shape[1] < 4 or not len(kp):
+            return None
+        if len(kp) != len(desc):
+            raise InputError(
+                self.database,
+                f"image_id {db_id} has {len(kp)} keypoints but {len(desc)} descriptors",
+            )
+        found = camera_keypoints(kp, desc)
+        return found.observed(sfm, image_id) if self.observed_only else found
+
+
+@dataclass(frozen=True)
+class ArrayKeypoints:
+    """Keypoints held in memory per image (training scenes and benches: no database)."""
+
+    by_image: dict[int, CameraKeypoints]
+    observed_only: bool = False
+
+    def read(self, sfm, image_id: int) -> CameraKeypoints | None:
+        """The keypoints of `image_id`, None if unknown (restricted only where aligned)."""
+        found = self.by_image.get(image_id)
+        return found.observed(sfm, image_id) if found and self.observed_only else found
+
+
+def database_keypoints(database: Path, names: dict[int, str]) -> DatabaseKeypoints | None:
+    """The database's keypoint shapes, if it stores any (4 or 6 columns), else None."""
+    if db.keypoint_columns(database) not in (4, 6):
+        return None
+    by_name = db.read_images(database)
+    ids = {i: by_name[n].image_id for i, n in names.items() if n in by_name}
+    return DatabaseKeypoints(database, ids) if ids else None

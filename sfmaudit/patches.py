@@ -1,0 +1,151 @@
+"""The release-setting attack: decode every keypoint's descriptor and paste it where it was.
+
+Pittaluga et al. attack one descriptor per 3D point with no keypoint geometry. A COLMAP release
+ships more: `database.db` holds each keypoint's affine shape (scale, orientation) beside its
+descriptor, for every keypoint of every registered image. At a registered camera an attacker
+can therefore invert that image's own SIFT features (the paper's Table 1, single-image
+setting): the decoder (`models/decoder.onnx`, trained by `sfmaudit.train.decoder`) turns each
+descriptor into the colour patch it describes, in its own frame, and the patches are pasted
+through their frames onto a base image: the cascade's reconstruction from the same map when
+there is one, else colour interpolation, else grey. Where patches overlap they are averaged
+with SIFT's Gaussian window; where none reaches, the base stays.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cascade import MANIFEST, default_models_dir, verified_session
+from .errors import InputError
+from .keypoints import PATCH, SUPPORT, CameraKeypoints, paste_patches, to_window
+from .render import Crop
+
+DECODER_KEY = "decoder"
+BATCH = 8192
+PRIOR = 1.0  # weight of the base image, in units of one patch centre's weight
+
+
+@dataclass(frozen=True)
+class DecoderEntry:
+    """The manifest's "decoder" object."""
+
+    path: Path
+    sha256: str
+    support: float
+    patch: int
+    meta: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def describe(self) -> dict:
+        """Facts for the report."""
+        keys = ("training", "validation", "parity_max_abs_diff", "weights")
+        facts = {"file": self.path.name, "sha256": self.sha256, "support": self.support}
+        return facts | {k: self.meta[k] for k in keys if k in self.meta}
+
+
+def load_decoder_entry(models_dir: Path | None = None) -> DecoderEntry | None:
+    """The validated "decoder" entry of the manifest; None when no decoder is installed."""
+    folder = Path(models_dir) if models_dir is not None else default_models_dir()
+    manifest = folder / MANIFEST
+    if not manifest.is_file():
+        return None
+    try:
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(manifest, f"not a readable JSON manifest: {e}") from None
+    raw = doc.get(DECODER_KEY) if isinstance(doc, dict) else None
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise InputError(manifest, '"decoder" must be an object')
+    file, sha = raw.get("file"), raw.get("sha256")
+    if not isinstance(file, str) or not file or Path(file).name != file:
+        raise InputError(manifest, '"decoder".file must be a plain file name in the folder')
+    if not isinstance(sha, str) or len(sha) != 64:
+        raise InputError(manifest, '"decoder".sha256 must be 64 hex digits')
+    if raw.get("support") != SUPPORT or raw.get("patch") != PATCH:
+        raise InputError(
+            manifest, f'"decoder" must decode {PATCH}x{PATCH} patches over {SUPPORT:g} scales'
+        )
+    return DecoderEntry(folder / file, sha.lower(), SUPPORT, PATCH, dict(raw))
+
+
+class PatchDecoder:
+    """The descriptor decoder in one onnxruntime session, checked against its sha256."""
+
+    def __init__(self, entry: DecoderEntry, threads: int = 1):
+        self.entry = entry
+        self.session = verified_session(entry.path, entry.sha256, threads, "decoder model")
+        self.input = self.session.get_inputs()[0].name
+        shape = self.session.get_outputs()[0].shape
+        if len(shape) != 4 or list(shape[1:]) != [PATCH, PATCH, 3]:
+            raise InputError(entry.path, f"output shape {shape}, want Nx{PATCH}x{PATCH}x3")
+
+    def __call__(self, descriptors: np.ndarray) -> np.ndarray:
+        """(N, PATCH, PATCH, 3) float32 RGB in [0, 1] from (N, 128) uint8 descriptors."""
+        out = [
+            self.session.run(None, {self.input: descriptors[i : i + BATCH].astype(np.float32)})[0]
+            for i in range(0, len(descriptors), BATCH)
+        ]
+        if not out:
+            return np.zeros((0, PATCH, PATCH, 3), np.float32)
+        return np.concatenate(out).astype(np.float32)
+
+
+def paste_onto(base: np.ndarray, crop: Crop, keypoints: CameraKeypoints, patches: np.ndarray):
+    """`base` (H, W, 3) in [0, 1] with the decoded patches pasted through their frames."""
+    h, w = base.shape[:2]
+    pos, frames = to_window(keypoints.xy, keypoints.frames, crop)
+    acc, weight = paste_patches((h, w), pos, frames, patches)
+    out = (acc + PRIOR * base) / (weight + PRIOR)[..., None]
+    return np.clip(out, 0, 1).astype(np.float32)
+
+
+@dataclass
+class PatchAttack:
+    """Decoded keypoint patches pasted over the base attack's reconstruction of one variant.
+
+    `base` names the candidate pasted onto (e.g. "cascade zDC"), None for interpolation (with
+    colour) or grey.
+    """
+
+    attrs: tuple[str, ...]
+    decoder: PatchDecoder
+    base: str | None
+
+    @property
+    def name(self) -> str:
+        """How reports name it, e.g. 'patches zDC+K' (K: the keypoints' shapes)."""
+        return f"patches {''.join(self.attrs)}+K"
+
+    @property
+    def key(self) -> tuple:
+        """What decides its output at a view, given the keypoints."""
+        return ("patches", self.attrs, self.base)
+
+    def reconstruct(
+        self,
+        base: np.ndarray,
+        crop: Crop,
+        keypoints: CameraKeypoints,
+        decoded: np.ndarray,
+        timings: dict[str, float],
+    ) -> np.ndarray:
+        """The release-setting reconstruction at the report's window (`decoded`: the patches)."""
+        start = time.perf_counter()
+        image = paste_onto(base, crop, keypoints, decoded)
+        timings["paste_s"] = timings.get("paste_s", 0.0) + time.perf_counter() - start
+        return image
+
+    def describe(self) -> dict:
+        """JSON-ready facts about the attack."""
+        return {
+            "attack": "patches",
+            "attrs": list(self.attrs),
+            "base": self.base,
+            "decoder": self.decoder.entry.describe(),
+        }

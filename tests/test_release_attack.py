@@ -1,0 +1,207 @@
+"""The release setting: keypoint shapes read, patches pasted through them, `--strip keypoints`."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import EXAMPLE, make_map
+
+from sfmaudit import database as db
+from sfmaudit.keypoints import (
+    ArrayKeypoints,
+    CameraKeypoints,
+    affine_frames,
+    camera_keypoints,
+    database_keypoints,
+    paste_patches,
+    to_window,
+)
+from sfmaudit.patches import load_decoder_entry, paste_onto
+from sfmaudit.render import Crop
+from sfmaudit.scores import Target, score
+from sfmaudit.sfmmap import load_map
+from sfmaudit.source import open_source
+from sfmaudit.strip import StripSpec, strip
+from sfmaudit.train.keypoints import sample_patches
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load(path: Path):
+    """The map at `path` as `scan` loads it."""
+    with open_source(str(path), progress=False) as source:
+        return load_map(source)
+
+
+def _texture(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
+    """A smooth random colour texture, uint8 RGB."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 256, (h // 8, w // 8, 3)).astype(np.uint8)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
+
+
+def _keypoints(n: int, h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Random positions (COLMAP pixels) and 4-column shapes: scale 1-4 px, any orientation."""
+    rng = np.random.default_rng(seed)
+    kp = np.column_stack(
+        [
+            rng.uniform(0, w, n),
+            rng.uniform(0, h, n),
+            rng.uniform(1, 4, n),
+            rng.uniform(-np.pi, np.pi, n),
+        ]
+    ).astype(np.float32)
+    return kp[:, :2].astype(np.float64), affine_frames(kp)
+
+
+def test_four_and_six_column_shapes_give_one_frame():
+    kp4 = np.array([[10, 20, 2.0, 0.3]], np.float32)
+    c, s = 2 * np.cos(0.3), 2 * np.sin(0.3)
+    kp6 = np.array([[10, 20, c, -s, s, c]], np.float32)
+    assert np.allclose(affine_frames(kp4), affine_frames(kp6), atol=1e-6)
+    with pytest.raises(ValueError, match="4 or 6 columns"):
+        affine_frames(np.zeros((3, 2)))
+
+
+def test_pasting_true_patches_recovers_the_photo():
+    rgb = _texture()
+    h, w = rgb.shape[:2]
+    xy, frames = _keypoints(1500, h, w)
+    crop = Crop.center(w, h, 128)
+    target = Target.of(crop.apply(rgb).astype(np.float32) / 255)
+    grey = np.full((128, 128, 3), 0.5, np.float32)
+    true = sample_patches(rgb, xy, frames).astype(np.float32) / 255
+    kp = CameraKeypoints(xy, frames, np.zeros((len(xy), 128), np.uint8))
+    pasted = score(paste_onto(grey, crop, kp, true), target)
+    shuffled = score(paste_onto(grey, crop, kp, true[::-1]), target)
+    assert pasted.ssim > 0.6 and pasted.mae < 0.06
+    assert pasted.ssim > shuffled.ssim + 0.3  # the patches must land where they were taken
+
+
+def test_pasting_through_a_flipped_window_flips_the_result():
+    rgb = _texture(seed=1)
+    h, w = rgb.shape[:2]
+    xy, frames = _keypoints(400, h, w, seed=1)
+    patches = sample_patches(rgb, xy, frames).astype(np.float32) / 255
+    plain = Crop.window(w, h, 200, 160, 10, 5)
+    flipped = replace(plain, flip=True)
+    a = paste_patches((160, 160), *to_window(xy, frames, plain), patches)
+    b = paste_patches((160, 160), *to_window(xy, frames, flipped), patches)
+    assert np.allclose(a[1], b[1][:, ::-1], atol=1e-4)
+    assert np.allclose(a[0], b[0][:, ::-1], atol=1e-3)
+
+
+def test_zeroed_descriptor_rows_are_not_shipped_keypoints():
+    kp = np.array([[1, 1, 1, 0], [2, 2, 1, 0], [3, 3, 1, 0]], np.float32)
+    desc = np.ones((3, 128), np.uint8)
+    desc[1] = 0  # `strip --keep` zeroes the rows of dropped keypoints
+    found = camera_keypoints(kp, desc)
+    assert found.rows.tolist() == [0, 2]
+    assert found.xy[:, 0].tolist() == [1, 3]
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> Path:
+    return make_map(tmp_path_factory.mktemp("release") / "proj", num_points=300)
+
+
+def test_a_database_with_shapes_ships_every_keypoint_of_an_image(synthetic):
+    sfm = _load(synthetic)
+    if db.keypoint_columns(synthetic / "database.db") not in (4, 6):
+        assert sfm.keypoints is None
+        pytest.skip("this pycolmap synthesises keypoints without shapes")
+    image_id = next(iter(sfm.images))
+    every = sfm.keypoints.read(sfm, image_id)
+    observed = replace(sfm.keypoints, observed_only=True).read(sfm, image_id)
+    tracked = set(sfm.track_point2D_idxs[sfm.track_image_ids == image_id].tolist())
+    assert set(observed.rows.tolist()) == tracked
+    assert len(every) >= len(observed)
+
+
+def test_the_room_ships_keypoint_shapes_and_strip_keypoints_removes_them():
+    sfm = _load(EXAMPLE)
+    assert sfm.keypoints is not None and sfm.keypoints.db_ids
+    image_id = next(iter(sfm.images))
+    kp = sfm.keypoints.read(sfm, image_id)
+    assert len(kp) > 100 and np.all(np.abs(np.linalg.det(kp.frames)) > 0)
+    assert strip(sfm, StripSpec.parse(["keypoints"])).keypoints is None
+    assert strip(sfm, StripSpec.parse(["sift"])).keypoints is None
+    kept = strip(sfm, StripSpec(keep=0.5))
+    assert kept.keypoints.observed_only
+    assert len(kept.keypoints.read(kept, image_id)) < len(kp)
+    assert StripSpec.parse(["keypoints"]).label == "no keypoints"
+    assert StripSpec.parse(["sift", "keypoints"]).label == "no sift"
+
+
+def test_no_database_means_no_keypoints(tmp_path):
+    root = make_map(tmp_path / "p", num_points=100, database=False)
+    assert _load(root).keypoints is None
+
+
+def test_database_keypoints_need_shapes(tmp_path):
+    root = make_map(tmp_path / "p", num_points=100)
+    path = root / "database.db"
+    names = {1: "no such image"}
+    found = database_keypoints(path, names)
+    assert found is None or not found.db_ids.get(1)
+
+
+def test_array_keypoints_restrict_only_when_aligned():
+    kp = CameraKeypoints(
+        np.zeros((3, 2)), np.tile(np.eye(2), (3, 1, 1)), np.ones((3, 128), np.uint8)
+    )
+    store = ArrayKeypoints({1: kp}, observed_only=True)
+    assert store.read(None, 1) is kp  # not point2D-aligned: nothing to restrict by
+    assert store.read(None, 2) is None
+
+
+@pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
+def test_the_shipped_decoder_recovers_patch_structure():
+    import cv2
+
+    from sfmaudit.patches import PatchDecoder
+    from sfmaudit.train.keypoints import extract, sift_extractor
+
+    rgb = _texture(480, 640, seed=3)
+    path = Path(__file__).parent / "_decoder_probe.png"
+    cv2.imwrite(str(path), rgb[:, :, ::-1])
+    try:
+        kp, desc, photo = extract(path, sift_extractor(2048))
+    finally:
+        path.unlink(missing_ok=True)
+    frames = affine_frames(kp)
+    true = sample_patches(photo, kp[:, :2], frames).astype(np.float32).mean(-1)
+    decoded = PatchDecoder(load_decoder_entry(REPO / "models"))(desc).mean(-1)
+    a = decoded.reshape(len(kp), -1)
+    b = true.reshape(len(kp), -1)
+    a, b = a - a.mean(1, keepdims=True), b - b.mean(1, keepdims=True)
+    corr = (a * b).sum(1) / np.sqrt((a**2).sum(1) * (b**2).sum(1) + 1e-9)
+    shuffled = (a * b[::-1]).sum(1) / np.sqrt((a**2).sum(1) * (b[::-1] ** 2).sum(1) + 1e-9)
+    assert np.nanmean(corr) > 0.4 > np.nanmean(shuffled) + 0.3
+
+
+def test_strip_keypoints_writes_positions_and_observed_descriptors_only(tmp_path):
+    from conftest import tree_hash
+
+    from sfmaudit.strip import write_stripped
+
+    before = tree_hash(EXAMPLE)
+    sfm = _load(EXAMPLE)
+    out = tmp_path / "release"
+    write_stripped(sfm, StripSpec.parse(["keypoints"]), out)
+    assert tree_hash(EXAMPLE) == before
+    assert db.keypoint_columns(out / "database.db") == 2
+    shipped = _load(out)
+    assert shipped.keypoints is None and shipped.descriptors is not None
+    assert np.array_equal(shipped.descriptors, sfm.descriptors)  # localisation still works
+    image_id = next(iter(sfm.images))
+    db_id = sfm.keypoints.db_ids[image_id]
+    desc = dict(db.iter_descriptors(out / "database.db", [db_id]))[db_id]
+    observed = set(sfm.track_point2D_idxs[sfm.track_image_ids == image_id].tolist())
+    assert set(np.flatnonzero(desc.any(1)).tolist()) <= observed
+    assert len(sfm.keypoints.read(sfm, image_id)) > len(observed)  # the original shipped more
