@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from . import database as db
@@ -18,6 +19,9 @@ from .errors import InputError
 
 SUPPORT = 12.0  # patch side in keypoint scales: SIFT's 4×4 bins of 3 scales each
 PATCH = 12  # decoded patch samples per side
+FALLOFF = 0.35  # paste weight: a Gaussian of this share of the support (bench/decoder.py)
+SCALE_POWER = 1.0  # and (scale / median scale) ** -SCALE_POWER: fine keypoints win overlaps
+MAX_SIDE = 2.5 * PATCH  # px a patch spans at most where it is pasted (paste_pyramid)
 
 
 def affine_frames(keypoints: np.ndarray) -> np.ndarray:
@@ -67,14 +71,14 @@ def paste_patches(
     patches: np.ndarray,
     *,
     support: float = SUPPORT,
-    falloff: float = 0.25,
-    scale_power: float = 0.0,
+    falloff: float = FALLOFF,
+    gain: np.ndarray | None = None,
     max_pairs: int = 8_000_000,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted sum (H, W, C) of patches pasted through their frames, and the weights (H, W).
 
     Each patch covers `support` keypoint scales; its weight is a Gaussian of `falloff`·support
-    (SIFT's own window) times scale**-scale_power, so fine keypoints can win over coarse ones.
+    (SIFT's window is about this wide), times `gain` (N,) per keypoint if given.
     """
     h, w = shape
     c = patches.shape[-1]
@@ -102,8 +106,8 @@ def paste_patches(
     k, px, py, q = k[inside], px[inside], py[inside], q[inside]
     sigma = falloff * support
     wgt = np.exp(-(q**2).sum(1) / (2 * sigma**2))
-    if scale_power:
-        wgt *= frame_scales(frames)[k] ** -scale_power
+    if gain is not None:
+        wgt *= gain[k]
     p = patches.shape[1]
     grid = (q / support + 0.5) * p - 0.5  # patch sample coordinates (col, row)
     values = _bilinear(patches.astype(np.float32), k, grid[:, 1], grid[:, 0])
@@ -204,3 +208,47 @@ def database_keypoints(database: Path, names: dict[int, str]) -> DatabaseKeypoin
     by_name = db.read_images(database)
     ids = {i: by_name[n].image_id for i, n in names.items() if n in by_name}
     return DatabaseKeypoints(database, ids) if ids else None
+
+
+def paste_pyramid(
+    shape: tuple[int, int],
+    pos: np.ndarray,
+    frames: np.ndarray,
+    patches: np.ndarray,
+    *,
+    support: float = SUPPORT,
+    scale_power: float = SCALE_POWER,
+    max_side: float = MAX_SIDE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`paste_patches`, each patch pasted at the coarsest level where it spans <= `max_side` px.
+
+    A coarse keypoint's patch holds PATCH² samples however many pixels it covers: pasting it at
+    full resolution costs its area and adds nothing that upsampling a coarser paste would not.
+    Weights also take (scale / median scale) ** -scale_power, relative so zoom does not matter.
+    """
+    h, w = shape
+    acc = np.zeros((h, w, patches.shape[-1]), np.float32)
+    weight = np.zeros((h, w), np.float32)
+    if not len(pos):
+        return acc, weight
+    scales = frame_scales(frames)
+    gain = (scales / np.median(scales)) ** -scale_power
+    level = np.ceil(np.log2(np.maximum(scales * support / max_side, 1.0))).astype(int)
+    for lv in np.unique(np.minimum(level, 8)):
+        rows = np.flatnonzero(np.minimum(level, 8) == lv)
+        f = 2.0**lv
+        small = (max(1, int(np.ceil(h / f))), max(1, int(np.ceil(w / f))))
+        a, wt = paste_patches(
+            small, pos[rows] / f, frames[rows] / f, patches[rows], support=support, gain=gain[rows]
+        )
+        if lv:  # back onto the full grid: pixel centres line up as in the pyramid's scaling
+            a = cv2.resize(
+                a, (int(small[1] * f), int(small[0] * f)), interpolation=cv2.INTER_LINEAR
+            )
+            wt = cv2.resize(
+                wt, (int(small[1] * f), int(small[0] * f)), interpolation=cv2.INTER_LINEAR
+            )
+            a, wt = a[:h, :w].reshape(h, w, -1), wt[:h, :w]
+        acc += a
+        weight += wt
+    return acc, weight

@@ -22,12 +22,12 @@ import numpy as np
 
 from .cascade import MANIFEST, default_models_dir, verified_session
 from .errors import InputError
-from .keypoints import PATCH, SUPPORT, CameraKeypoints, paste_patches, to_window
+from .keypoints import PATCH, SUPPORT, CameraKeypoints, paste_pyramid, to_window
 from .render import Crop
 
 DECODER_KEY = "decoder"
 BATCH = 8192
-PRIOR = 1.0  # weight of the base image, in units of one patch centre's weight
+PRIOR = 0.5  # weight of the base image, in units of one patch centre's weight (bench/decoder.py)
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ def paste_onto(base: np.ndarray, crop: Crop, keypoints: CameraKeypoints, patches
     """`base` (H, W, 3) in [0, 1] with the decoded patches pasted through their frames."""
     h, w = base.shape[:2]
     pos, frames = to_window(keypoints.xy, keypoints.frames, crop)
-    acc, weight = paste_patches((h, w), pos, frames, patches)
+    acc, weight = paste_pyramid((h, w), pos, frames, patches)
     out = (acc + PRIOR * base) / (weight + PRIOR)[..., None]
     return np.clip(out, 0, 1).astype(np.float32)
 

@@ -176,9 +176,16 @@ def variant_record(
         "label": variant.label,
         "strip": None
         if spec is None
-        else {"color": spec.color, "sift": spec.sift, "keep": spec.keep, "seed": spec.seed},
+        else {
+            "color": spec.color,
+            "sift": spec.sift,
+            "keypoints": spec.keypoints,
+            "keep": spec.keep,
+            "seed": spec.seed,
+        },
         **variant.attack.describe(),
         "subset_attacks": [a.name for a in variant.subsets],
+        "release_attacks": [p.name for p in variant.patches],
         "verdict": verdict.status,
         "triggered": list(verdict.triggered),
         "gate_results": [

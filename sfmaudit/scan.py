@@ -76,6 +76,7 @@ class CameraResult:
             **self.view.describe(),
             "scored": self.scores is not None,
             "attack_used": self.attack_used,
+            "setting": "release" if self.attack_used == "patches" else "paper",
             "note": self.note,
             "points": self.points,
             "visible_points": self.kept,

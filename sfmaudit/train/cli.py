@@ -398,3 +398,23 @@ def export_decoder_cmd(run_dir: Path, out: Path) -> None:
     entry = install_decoder(run_dir, out)
     diff = entry["parity_max_abs_diff"]
     click.echo(f"{out / entry['file']}: {entry['bytes']:,} bytes, parity {diff:.2e}")
+
+
+@train.command()
+@click.argument("photos_dir", type=DIR)
+@click.argument("cache_dir", type=DIR)
+@click.option("--scenes", "count", default=16, show_default=True, help="Scenes to generate.")
+@click.option("--start", default=0, show_default=True, help="Index of the first scene.")
+@click.option(
+    "--textures",
+    type=click.Path(path_type=Path, exists=True, file_okay=False),
+    required=True,
+    help="Folder of photos to texture the scenes with.",
+)
+@click.option("--seed", default=0, show_default=True)
+def synth(photos_dir: Path, cache_dir: Path, count: int, start: int, textures: Path, seed: int):
+    """Generate synthetic rooms, reconstruct them and label visibility exactly (cached)."""
+    from .synth import build_synth
+
+    for facts in build_synth(photos_dir, cache_dir, count, textures, seed, start):
+        click.echo(json.dumps(facts))

@@ -60,15 +60,16 @@ def sample_patches(
     for lv in range(int(level.max()) + 1):
         if lv:
             image = cv2.pyrDown(image)
-        rows = np.flatnonzero(level == lv)
-        if not len(rows):
-            continue
-        # Pyramid level lv: pixel centre c at level 0 sits at (c + 0.5) / 2**lv - 0.5.
-        p = pts[rows] / 2**lv - 0.5
-        mx = p[:, 0].reshape(-1, patch).astype(np.float32)
-        my = p[:, 1].reshape(-1, patch).astype(np.float32)
-        warped = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-        out[rows] = warped.reshape(len(rows), patch, patch, 3)
+        # cv2.remap takes maps of fewer than 2**15 rows: a few thousand patches at a time.
+        for rows in np.array_split(np.flatnonzero(level == lv), 1 + n * patch // 30_000):
+            if not len(rows):
+                continue
+            # Pyramid level lv: pixel centre c at level 0 sits at (c + 0.5) / 2**lv - 0.5.
+            p = pts[rows] / 2**lv - 0.5
+            mx = p[:, 0].reshape(-1, patch).astype(np.float32)
+            my = p[:, 1].reshape(-1, patch).astype(np.float32)
+            warped = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+            out[rows] = warped.reshape(len(rows), patch, patch, 3)
     return out
 
 

@@ -73,7 +73,15 @@ def with_track_descriptors(scene: TrainScene, fm: FeatureMap, rng: np.random.Gen
 def visibility_labels(
     scene: TrainScene, image_id: int, fm: FeatureMap, spec: SampleSpec
 ) -> np.ndarray:
-    """Per-pixel labels of `fm` (rendered at image `image_id`) by the rule in the module doc."""
+    """Per-pixel labels of `fm` (rendered at image `image_id`) by the rule in the module doc.
+
+    A synthetic scene's exact labels (ray cast against the true surfaces) replace the rule.
+    """
+    if scene.exact is not None and image_id in scene.exact:
+        labels = np.full(fm.depth.shape, UNDECIDED, np.int8)
+        exact = scene.exact[image_id][fm.point_index[fm.valid]]
+        labels[fm.valid] = np.where(exact >= 0, exact, UNDECIDED)
+        return labels
     observed = scene.observed(image_id)
     image = scene.sfm.images[image_id]
     camera = scene.sfm.cameras[image.camera_id]

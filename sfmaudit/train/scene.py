@@ -23,6 +23,9 @@ class TrainScene:
     name: str
     sfm: SfmMap
     track_descriptors: np.ndarray  # (E, 128) uint8, aligned with sfm.track_image_ids
+    # Exact visibility of every point in every registered view (synthetic scenes, synth.py):
+    # image_id -> (N,) int8, 1 visible, 0 occluded, -1 out of frame.
+    exact: dict[int, np.ndarray] | None = None
 
     @property
     def element_point(self) -> np.ndarray:
@@ -78,7 +81,18 @@ def load_scene(path: Path) -> TrainScene:
         images=images,
         source=source,
     )
-    return TrainScene(path.name, sfm, arrays["track_descriptors"])
+    return TrainScene(path.name, sfm, arrays["track_descriptors"], _exact_labels(path))
+
+
+def _exact_labels(path: Path) -> dict[int, np.ndarray] | None:
+    """`synth.py`'s exact labels of a scene, when it has trusted ones."""
+    file = path / "exact_labels.npz"
+    if not file.is_file():
+        return None
+    with np.load(file) as z:
+        if not bool(z["trusted"]):
+            return None
+        return dict(zip(z["image_ids"].tolist(), z["labels"], strict=True))
 
 
 def list_scenes(cache_dir: Path) -> list[str]:
