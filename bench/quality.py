@@ -146,9 +146,14 @@ def load_case(cache_dir: Path, name: str, size: int, max_images: int, seed: int)
 
 
 def default_scenes(manifest: Manifest | None) -> list[str]:
-    """The validation scenes recorded in the manifest's training metadata, in first-seen order."""
+    """CoarseNet's and RefineNet's validation scenes from the manifest, in first-seen order.
+
+    VisibNet's (synthetic scenes with exact labels) are benched by bench/visibility.py.
+    """
     names: list[str] = []
     for entry in manifest.entries if manifest else ():
+        if entry.net == "visib":
+            continue
         for name in (entry.meta.get("training") or {}).get("validation_scenes") or []:
             if name not in names:
                 names.append(name)
@@ -568,7 +573,37 @@ def targets(rows: list[dict]) -> list[dict]:
         values = ", ".join(f"{plus(v)} {cells[v][metric]:.3f}" for v in PAPER)
         detail = f"cascade, 100 %: {values}" + ("; broken: " + "; ".join(broken) if broken else "")
         out.append(_verdict(name, not broken, detail))
-    return out
+    return out + descriptor_targets(rows)
+
+
+def descriptor_targets(rows: list[dict]) -> list[dict]:
+    """Issue 12's paper-setting targets: descriptors leak almost as much as colour."""
+    c = {(v, f): _find(rows, "cascade", v, f) for v in PAPER for f in (0.2, 1.0)}
+    if any(r is None for r in c.values()):
+        return [_verdict("paper setting: z+D targets", False, "not measured: no cascade")]
+    s = {k: r["ssim"] for k, r in c.items()}
+    zd, zc, zdc, z = s["zD", 1.0], s["zC", 1.0], s["zDC", 1.0], s["z", 1.0]
+    drop = s["zDC", 1.0] - s["zDC", 0.2]
+    checks = [
+        ("z+D SSIM >= z+C SSIM (100 %)", zd >= zc, f"z+D {zd:.3f}, z+C {zc:.3f}: {zd - zc:+.3f}"),
+        (
+            "z+D within 0.02 of z+D+C (100 %)",
+            zdc - zd <= 0.02,
+            f"z+D {zd:.3f}, z+D+C {zdc:.3f}: {zdc - zd:.3f} below",
+        ),
+        (
+            "z+D at least 0.10 above z (100 %)",
+            zd - z >= 0.10,
+            f"z+D {zd:.3f}, z {z:.3f}: {zd - z:+.3f}",
+        ),
+        ("z+D+C SSIM >= 0.342 (no regression)", zdc >= 0.342, f"z+D+C {zdc:.3f}"),
+        (
+            "z+D+C at 20 % within 0.04 of 100 %",
+            drop <= 0.04,
+            f"{s['zDC', 0.2]:.3f} at 20 %, {zdc:.3f} at 100 %: {drop:.3f} lower",
+        ),
+    ]
+    return [_verdict(f"paper setting: {name}", ok, detail) for name, ok, detail in checks]
 
 
 def by_scene(rows: list[dict], variant: str = "zDC") -> list[dict]:
@@ -1064,6 +1099,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     p.add_argument("--runs", type=Path, help="folder of training runs (train.log files)")
     p.add_argument(
+        "--curves-from",
+        type=Path,
+        help="an earlier quality.json whose validation curves to keep (the runs are gone)",
+    )
+    p.add_argument(
         "--coarse-visibility",
         choices=VISIBILITIES,
         default="none",
@@ -1071,9 +1111,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     a = p.parse_args(argv)
-    return run_bench(
-        "quality",
-        lambda: measure(
+
+    def doc() -> dict:
+        out = measure(
             a.cache,
             a.models or default_models_dir(),
             split_scenes(a.scenes),
@@ -1083,10 +1123,12 @@ def main(argv: list[str] | None = None) -> int:
             threads=a.threads,
             runs_dir=a.runs,
             coarse_visibility=a.coarse_visibility,
-        ),
-        a.out,
-        markdown,
-    )
+        )
+        if a.curves_from is not None and not out["validation_curves"]:
+            out["validation_curves"] = json.loads(a.curves_from.read_text())["validation_curves"]
+        return out
+
+    return run_bench("quality", doc, a.out, markdown)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,13 @@
 """The README gallery: the attack on the bundled example map, one PNG strip per camera.
 
-Each strip is projected points | reconstruction | original photo at 256², made by the same code
-as `sfmaudit scan` (plan_views, make_attack, scan_view and its thumbnails) with whatever models
-are installed; with none, the interpolation fallback, and the README says so. Cameras are not
-hand-picked: `--cameras N` of the registered images spread over the map by farthest-point
-sampling from `--seed`, as `scan --max-cameras N` picks them.
+Each strip is projected points | z+D | z+D+C in the paper's setting (the cascade: one
+descriptor per point, no keypoint geometry) | z+D and z+D+C in the release setting (the
+camera's own keypoints, shapes and descriptors from the database, decoded and pasted over the
+cascade's image) | the original photo, made by the same code as `sfmaudit scan` (plan_views,
+make_attack, scan_view) with whatever models are installed; with none, the interpolation
+fallback, and the README says so. Cameras are not hand-picked: `--cameras N` of the registered
+images spread over the map by farthest-point sampling from `--seed`, as `scan --max-cameras N`
+picks them.
 
 Writes docs/gallery/<camera>.png (stale PNGs there are removed) and rewrites the part of
 README.md between `<!-- gallery:start -->` and `<!-- gallery:end -->` (appending a "## Gallery"
@@ -34,7 +37,8 @@ sys.path.insert(0, str(REPO))
 from sfmaudit.attack import Attack, make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
-from sfmaudit.scan import load_view_photo, scan_view  # noqa: E402
+from sfmaudit.patches import PatchAttack, PatchDecoder, load_decoder_entry  # noqa: E402
+from sfmaudit.scan import Memo, image_thumb, load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
 from sfmaudit.viewpoints import plan_views  # noqa: E402
@@ -67,11 +71,10 @@ def file_stem(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]+", "_", stem).strip("_") or "camera"
 
 
-def strip_png(thumbs: dict[str, np.ndarray]) -> bytes:
-    """points | reconstruction | photo side by side, as PNG bytes (maximum compression)."""
-    panels = [thumbs["points"], thumbs["recon"], thumbs["photo"]]
+def strip_png(panels: list[np.ndarray]) -> bytes:
+    """The panels side by side with white gaps, as PNG bytes (maximum compression)."""
     gap = np.full((panels[0].shape[0], GAP, 3), 255, np.uint8)
-    row = np.hstack([panels[0], gap, panels[1], gap, panels[2]])
+    row = np.hstack([part for p in panels for part in (gap, p)][1:])
     ok, data = cv2.imencode(
         ".png", cv2.cvtColor(row, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9]
     )
@@ -107,38 +110,62 @@ def attack_text(attack: Attack, models_dir: Path) -> str:
     return text
 
 
-def gallery_body(
-    rows: list[dict], attack: Attack, models_dir: Path, args: argparse.Namespace
-) -> str:
+PANELS = ("paper z+D", "paper z+D+C", "release z+D", "release z+D+C")
+
+
+def gallery_body(rows: list[dict], attack: Attack, models_dir: Path, args, release: bool) -> str:
     """The markdown between the markers: how it was made, then one table row per camera."""
-    kind = "interpolation (fallback)" if attack.cascade is None else f"cascade {attack.variant}"
+    setting = (
+        " Release setting: each camera's own keypoints (affine shape and descriptor, as the "
+        "map's `database.db` ships them) decoded by `decoder.onnx` and pasted over the "
+        "cascade's image (`sfmaudit/patches.py`)."
+        if release
+        else " No descriptor decoder installed: the release setting is not shown."
+    )
+    shown = [p for p in PANELS if release or p.startswith("paper")]
     lines = [
         f"The attack on the bundled synthetic map `examples/room` at {args.size}², "
         f"{len(rows)} cameras spread over the map (seed {args.seed}, not hand-picked), "
-        f"made by `python examples/make_gallery.py`. Attack: {attack_text(attack, models_dir)}.",
+        f"made by `python examples/make_gallery.py`. Paper setting: "
+        f"{attack_text(attack, models_dir)}.{setting}",
         "Each strip: the projected points the attacker holds (magenta: dropped as occluded) | "
-        "the reconstruction | the original photo.",
+        + " | ".join(shown)
+        + " | the original photo. SSIM of each reconstruction:",
         "",
-        "| camera | points · reconstruction · photo | MAE | SSIM | PSNR | attack |",
-        "|---|---|---|---|---|---|",
+        "| camera | strip | " + " | ".join(shown) + " |",
+        "|---|---|" + "---|" * len(shown),
     ]
     for r in rows:
-        lines.append(
-            f"| {r['camera']} | ![{r['camera']}]({r['png']}) | {r['mae']:.3f} | "
-            f"{r['ssim']:.3f} | {r['psnr']:.2f} dB | {kind} |"
-        )
+        cells = " | ".join(f"{r['ssim'][p]:.3f}" for p in shown)
+        lines.append(f"| {r['camera']} | ![{r['camera']}]({r['png']}) | {cells} |")
     return "\n".join(lines)
+
+
+def _attacks(sfm, models_dir: Path, size: int, threads: int):
+    """The z+D+C and z+D cascades (scan's defaults) and, with a decoder, their release twins."""
+    manifest, cache = load_manifest(models_dir), SessionCache(threads)
+    full = make_attack(sfm, manifest, cache, size=size, models_dir=models_dir)
+    depth_sift = make_attack(
+        sfm, manifest, cache, size=size, models_dir=models_dir, attrs=("z", "D")
+    )
+    entry = load_decoder_entry(models_dir)
+    patches: tuple[PatchAttack, ...] = ()
+    if entry is not None and sfm.keypoints is not None and full.cascade is not None:
+        decoder = PatchDecoder(entry, max(1, threads))
+        patches = (
+            PatchAttack(("z", "D"), decoder, depth_sift.name),
+            PatchAttack(("z", "D", "C"), decoder, full.name),
+        )
+    return full, depth_sift, patches
 
 
 def make_gallery(
     models_dir: Path, cameras: int, size: int, seed: int, threads: int, out: Path
-) -> tuple[list[dict], Attack]:
+) -> tuple[list[dict], Attack, bool]:
     """Attack `cameras` spread-out views of the example, write their strips into `out`."""
     with open_source(EXAMPLE, progress=False) as source:
         sfm = load_map(source, seed)
-        attack = make_attack(
-            sfm, load_manifest(models_dir), SessionCache(threads), size=size, models_dir=models_dir
-        )  # scan's defaults
+        full, depth_sift, patches = _attacks(sfm, models_dir, size, threads)
         views, _ = plan_views(sfm, cameras, 0, seed, size)
         out.mkdir(parents=True, exist_ok=True)
         rows, written = [], set()
@@ -146,20 +173,34 @@ def make_gallery(
             photo, note, _ = load_view_photo(view, size)
             if photo is None:
                 raise InputError(view.photo or EXAMPLE, f"{view.name}: {note}")
-            # The gallery shows what the attack itself makes, not the scan's per-camera floor.
-            result = scan_view(sfm, view, attack, size, photo, None, thumb=size, floor=False)
-            name = f"{file_stem(view.name)}.png"
-            (out / name).write_bytes(strip_png(result.thumbs))
-            written.add(name)
-            s = result.scores
-            rel = Path(os.path.relpath(out / name, REPO)).as_posix()  # as README links it
-            rows.append(
-                {"camera": view.name, "png": rel, "mae": s.mae, "ssim": s.ssim, "psnr": s.psnr}
+            memo: Memo = {}  # every attack's image and scores, by (points, attack key)
+            result = scan_view(
+                sfm,
+                view,
+                (full, depth_sift),
+                size,
+                photo,
+                None,
+                thumb=size,
+                floor=False,
+                memo=memo,
+                patches=patches,
             )
+            keys = [depth_sift.key, full.key] + [p.key for p in patches]
+            shown = [memo[(1.0, k)] for k in keys]
+            panels = [result.thumbs["points"]]
+            panels += [image_thumb(image, size) for image, _ in shown]
+            panels.append(result.thumbs["photo"])
+            name = f"{file_stem(view.name)}.png"
+            (out / name).write_bytes(strip_png(panels))
+            written.add(name)
+            rel = Path(os.path.relpath(out / name, REPO)).as_posix()  # as README links it
+            ssim = {p: scores.ssim for p, (_, scores) in zip(PANELS, shown, strict=False)}
+            rows.append({"camera": view.name, "png": rel, "ssim": ssim})
     for stale in out.glob("*.png"):
         if stale.name not in written:
             stale.unlink()  # a camera of an earlier run that this run did not pick
-    return rows, attack
+    return rows, full, bool(patches)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -167,17 +208,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--models", type=Path, default=None, help="default: $SFMAUDIT_MODELS, models/")
     p.add_argument("--cameras", type=int, default=4)
-    p.add_argument("--size", type=int, default=256)
+    p.add_argument("--size", type=int, default=192)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: all cores)")
     a = p.parse_args(argv)
     models_dir = a.models or default_models_dir()
     try:
-        rows, attack = make_gallery(models_dir, a.cameras, a.size, a.seed, a.threads, GALLERY)
+        rows, attack, release = make_gallery(
+            models_dir, a.cameras, a.size, a.seed, a.threads, GALLERY
+        )
     except (InputError, ValueError) as e:
         print(f"make_gallery.py: error: {e}", file=sys.stderr)
         return 2
-    body = gallery_body(rows, attack, models_dir, a)
+    body = gallery_body(rows, attack, models_dir, a, release)
     README.write_text(replace_section(README.read_text(encoding="utf-8"), body), encoding="utf-8")
     total = sum(p.stat().st_size for p in GALLERY.glob("*.png"))
     print(body)

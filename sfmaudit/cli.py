@@ -88,6 +88,8 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     attrs = facts["attributes"]
     table.add_row("colour", _yes(attrs["color"]))
     table.add_row("SIFT descriptors", _yes(attrs["descriptors"]))
+    shapes = "yes (scale, orientation)"
+    table.add_row("keypoint shapes", shapes if attrs.get("keypoint_shapes") else "no")
     table.add_row("photos", f"{attrs['photos']} of {facts['registered_images']}")
     t = facts["track_length"]
     table.add_row(

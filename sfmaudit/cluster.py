@@ -141,7 +141,8 @@ def rebuild_plan(payload: Payload, scratch: Path) -> ScanPlan:
     models_dir = payload.models.materialise(scratch / "models")
     options = replace(payload.options, models_dir=models_dir)
     cache = SessionCache(1)
-    decoder = open_decoder(options) if payload.sfm.keypoints is not None else None
+    has_keypoints = payload.sfm.keypoints is not None
+    decoder = open_decoder(options) if options.release and has_keypoints else None
     variants = tuple(variant(payload.sfm, spec, options, cache, decoder) for spec in payload.specs)
     gallery = None
     if payload.gallery_ids is not None and payload.gallery_embeddings is not None:

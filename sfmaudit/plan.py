@@ -39,6 +39,7 @@ class ScanOptions:
     attrs: str | None = None  # `--attrs z,D`: checked against each variant's attributes
     fail_on: tuple[str, ...] = ()
     subsets: bool = True  # also attack with each subset of a variant's attributes
+    release: bool = True  # also attack with each registered camera's own keypoints
     frame: str = "full"  # "full": the whole image; "centre": the paper's central square
     reid: bool = True  # rank each reconstruction's photo among the map's photos
     time_budget: float | None = None  # seconds: scan cameras in spread order until it is spent
@@ -200,7 +201,7 @@ def build_plan(
     Raises ValueError for `--attrs` the map does not have, InputError for bad models.
     """
     cache = cache or SessionCache(options.threads)
-    decoder = open_decoder(options) if sfm.keypoints is not None else None
+    decoder = open_decoder(options) if options.release and sfm.keypoints is not None else None
     variants = tuple(variant(sfm, spec, options, cache, decoder) for spec in specs)
     views, notes = plan_views(
         sfm,

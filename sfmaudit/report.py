@@ -363,13 +363,16 @@ def summarise(
         summary["next_step"] = strip_command(origin, best.spec) if best and best.spec else None
         return summary
     summary = scan_summary(head, plan.gate.to_dict(), records[0])
-    summary["next_step"] = compare_command(origin, plan.variants[0].attack.attrs)
+    summary["next_step"] = compare_command(
+        origin, plan.variants[0].attack.attrs, plan.variants[0].sfm.keypoints is not None
+    )
     return summary
 
 
 def strip_command(origin: str, spec: StripSpec) -> str:
     """The `sfmaudit strip` line that writes the variant `spec` (OUT left to the user)."""
     items = ["color"] * spec.color + ["sift"] * spec.sift
+    items += ["keypoints"] * (spec.keypoints and not spec.sift)
     args = ["sfmaudit", "strip", origin, "stripped-map"]
     args += ["--strip", ",".join(items)] if items else []
     args += ["--keep", f"{spec.keep:g}"] if spec.keep < 1 else []
@@ -377,12 +380,14 @@ def strip_command(origin: str, spec: StripSpec) -> str:
     return shlex.join(args)
 
 
-def compare_command(origin: str, attrs: tuple[str, ...]) -> str:
+def compare_command(origin: str, attrs: tuple[str, ...], keypoints: bool = False) -> str:
     """The `sfmaudit compare` line with the what-ifs that apply to a map with `attrs`."""
     items = ["color"] * ("C" in attrs) + ["sift"] * ("D" in attrs)
     args = ["sfmaudit", "compare", origin]
     for what in [*items, ",".join(items)] if len(items) > 1 else items:
         args += ["--strip", what]
+    if keypoints and "D" in attrs:  # the release setting's inputs, beside colour and SIFT
+        args += ["--strip", "keypoints"]
     return shlex.join([*args, "--keep", "0.5", "--keep", "0.2"])
 
 

@@ -137,6 +137,14 @@ def _options(*, attrs: bool) -> Callable:
                 "recovers more. --no-subsets is faster and may under-report.",
             ),
             click.option(
+                "--release/--no-release",
+                default=True,
+                show_default=True,
+                help="Also attack in the release setting: each registered camera's own "
+                "keypoints (shapes and descriptors from the database) decoded into patches. "
+                "--no-release is faster and may under-report.",
+            ),
+            click.option(
                 "--reid/--no-reid",
                 default=True,
                 show_default=True,
@@ -265,6 +273,7 @@ def _scan_options(opts: dict) -> ScanOptions:
         attrs=opts.get("attrs"),
         fail_on=tuple(opts["fail_on"]),
         subsets=opts["subsets"],
+        release=opts["release"],
         frame=opts["frame"],
         reid=opts["reid"],
         time_budget=opts["time_budget"],

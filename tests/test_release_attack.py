@@ -205,3 +205,46 @@ def test_strip_keypoints_writes_positions_and_observed_descriptors_only(tmp_path
     observed = set(sfm.track_point2D_idxs[sfm.track_image_ids == image_id].tolist())
     assert set(np.flatnonzero(desc.any(1)).tolist()) <= observed
     assert len(sfm.keypoints.read(sfm, image_id)) > len(observed)  # the original shipped more
+
+
+@pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
+def test_compare_runs_the_release_setting_and_strip_keypoints_removes_it(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from sfmaudit.cli import main
+
+    out = tmp_path / "c"
+    args = ["compare", str(EXAMPLE), "--strip", "keypoints", "--max-cameras", "1", "--size", "128"]
+    args += ["--jobs", "1", "--no-utility", "--no-reid", "-q", "-o", str(out)]
+    args += ["--models", str(REPO / "models")]  # the tests default to no models
+    CliRunner().invoke(main, args, catch_exceptions=False)
+    summary = json.loads((out / "summary.json").read_text())
+    base, stripped = summary["variants"]
+    assert base["release_attacks"] == ["patches zDC+K", "patches zD+K"]
+    assert stripped["release_attacks"] == [] and stripped["strip"]["keypoints"] is True
+    names = {c["name"] for c in base["cameras"][0]["candidates"]}
+    assert {"patches zDC+K", "patches zD+K"} <= names
+    camera = base["cameras"][0]
+    best = max(c["ssim"] for c in camera["candidates"] if c["kind"] == "attack")
+    assert camera["scores"]["ssim"] == best
+    assert camera["setting"] == ("release" if camera["attack_used"] == "patches" else "paper")
+    assert all(c["setting"] == "paper" for c in stripped["cameras"])
+    assert stripped["leak"]["ssim"]["mean"] <= base["leak"]["ssim"]["mean"]
+
+
+@pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
+def test_no_release_plans_no_patch_attacks_and_no_sift_plans_none_either():
+    from sfmaudit.plan import Gate, ScanOptions, build_plan
+
+    sfm = _load(EXAMPLE)
+    gate = Gate.parse(())
+    opts = ScanOptions(models_dir=REPO / "models", max_cameras=1, reid=False)
+    specs = [None, StripSpec(sift=True), StripSpec(color=True)]
+    plan = build_plan(sfm, specs, opts, gate)
+    names = [[p.name for p in v.patches] for v in plan.variants]
+    assert names == [["patches zDC+K", "patches zD+K"], [], ["patches zD+K"]]
+    assert plan.variants[0].holds(plan.variants[2]) and not plan.variants[1].holds(plan.variants[0])
+    off = build_plan(sfm, specs, replace(opts, release=False), gate)
+    assert all(not v.patches for v in off.variants)

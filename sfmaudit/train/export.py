@@ -16,7 +16,15 @@ import torch
 from torch import nn
 
 from .fit import FitConfig, load_checkpoint
-from .nets import SIZE_MULTIPLE, VARIANTS, InversionNet, expand_variant, in_channels, variant_key
+from .nets import (
+    FULL,
+    SIZE_MULTIPLE,
+    VARIANTS,
+    InversionNet,
+    expand_variant,
+    in_channels,
+    variant_key,
+)
 
 OPSET = 17
 PARITY_TOL = 1e-3
@@ -46,6 +54,20 @@ class Exported(nn.Module):
         return self.model(full, coarse, flags)
 
 
+class FromDepth(nn.Module):
+    """A shared VisibNet fixed to depth alone, for every variant: any channel count in, only
+    channel 0 (depth) read. Visibility is geometry; on the exact labels the descriptor and
+    colour inputs made the shared net drop more visible points (sfmaudit/train/README.md)."""
+
+    def __init__(self, model: InversionNet):
+        super().__init__()
+        self.model, self.attrs = model, ("z",)
+
+    def forward(self, features: torch.Tensor, coarse: torch.Tensor | None = None):
+        full, flags = expand_variant(features[:, :1], ("z",))
+        return self.model(full, coarse, flags)
+
+
 def example_input(attrs: tuple[str, ...], h: int, w: int, seed: int = 0) -> np.ndarray:
     """A feature-map-like (1, C, h, w) input: ~20 % of pixels hold a point."""
     rng = np.random.default_rng(seed)
@@ -57,13 +79,16 @@ def example_input(attrs: tuple[str, ...], h: int, w: int, seed: int = 0) -> np.n
 
 
 def export_onnx(module: Exported, path: Path, net: str) -> None:
-    """Write `module` to `path` with dynamic H and W (multiples of 64)."""
-    x = torch.from_numpy(example_input(module.attrs, SIZE_MULTIPLE, SIZE_MULTIPLE))
+    """Write `module` to `path` with dynamic H and W (multiples of 64; FromDepth: and C)."""
+    attrs = FULL if isinstance(module, FromDepth) else module.attrs
+    x = torch.from_numpy(example_input(attrs, SIZE_MULTIPLE, SIZE_MULTIPLE))
     names, args = ["features"], (x,)
     if net == "refine":
         names.append("coarse")
         args = (x, torch.zeros(1, 3, SIZE_MULTIPLE, SIZE_MULTIPLE))
     axes = {n: {2: "H", 3: "W"} for n in [*names, "out"]}
+    if isinstance(module, FromDepth):
+        axes["features"][1] = "C"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
@@ -78,11 +103,15 @@ def export_onnx(module: Exported, path: Path, net: str) -> None:
         )
 
 
-def parity(module: Exported, path: Path, net: str, h: int = 128, w: int = 192) -> float:
-    """Max abs difference of onnxruntime vs torch (fp32) on one input of size h×w."""
+def parity(module: Exported, path: Path, net: str, h: int = 128, w: int = 192, attrs=None) -> float:
+    """Max abs difference of onnxruntime vs torch (fp32) on one input of size h×w.
+
+    Images for CoarseNet and RefineNet; VisibNet's visible probability (its logits reach
+    tens, where fp16 weights move them by 1e-3 and the probability by far less).
+    """
     import onnxruntime as ort
 
-    x = example_input(module.attrs, h, w, seed=1)
+    x = example_input(attrs or module.attrs, h, w, seed=1)
     feeds = {"features": x}
     args = [torch.from_numpy(x)]
     if net == "refine":
@@ -95,6 +124,8 @@ def parity(module: Exported, path: Path, net: str, h: int = 128, w: int = 192) -
     got = session.run(["out"], feeds)[0]
     if got.shape != ref.shape:
         raise RuntimeError(f"{path.name}: onnxruntime gave {got.shape}, torch {ref.shape}")
+    if net == "visib":  # what the scan thresholds is the probability, not the logit's scale
+        got, ref = 1 / (1 + np.exp(-got)), 1 / (1 + np.exp(-ref))
     return float(np.abs(got - ref).max())
 
 
@@ -166,13 +197,46 @@ def store_fp16(path: Path) -> None:
     onnx.save(compress_weights(onnx.load(str(path)), "fp16"), str(path))
 
 
+def export_from_depth(
+    model: InversionNet, cfg: FitConfig, state: dict, models_dir: Path, variants, weights: str
+) -> list[dict]:
+    """One `visib_depth.onnx` (depth read, any channel count) listed for every variant."""
+    module = FromDepth(model)
+    path = models_dir / "visib_depth.onnx"
+    export_onnx(module, path, cfg.net)
+    if weights == "fp16":
+        store_fp16(path)
+    diff = max(parity(module, path, cfg.net, attrs=VARIANTS[v]) for v in variants)
+    if not diff <= PARITY_TOL:
+        raise RuntimeError(f"{path.name}: onnxruntime differs from torch by {diff:.2e}")
+    entries = []
+    for variant in variants:
+        entry = manifest_entry(cfg, state, "z", path, diff) | {"weights": weights}
+        z_scores = entry["validation"]
+        entry |= {
+            "variant": variant,
+            "inputs": {"features": f"1x{in_channels(VARIANTS[variant])}xHxW (depth read)"},
+            "visibility_from": "depth",
+            "validation": z_scores,
+        }
+        entries.append(entry)
+    write_manifest(models_dir, entries)
+    return entries
+
+
 def export_checkpoint(
-    ckpt: Path, models_dir: Path, variants: tuple[str, ...] | None = None, weights: str = "fp16"
+    ckpt: Path,
+    models_dir: Path,
+    variants: tuple[str, ...] | None = None,
+    weights: str = "fp16",
+    visib_from_depth: bool = True,
 ) -> list[dict]:
     """Export a checkpoint (a shared net: once per variant), check parity, update the manifest.
 
     `weights="fp16"` stores weights as fp16 (compacted checkpoints hold fp16 already), so the
-    four variant files of a shared net fit in `models/` beside the other nets.
+    four variant files of a shared net fit in `models/` beside the other nets. A shared
+    VisibNet is exported from depth alone (`FromDepth`, one file) unless `visib_from_depth`
+    is False.
     """
     model, cfg, state = load_checkpoint(ckpt)
     if variants is None:
@@ -183,6 +247,8 @@ def export_checkpoint(
     if not cfg.shared and variants != (variant_key(cfg.attrs),):
         raise ValueError(f"{ckpt} was trained for variant {variant_key(cfg.attrs)} only")
     models_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.net == "visib" and cfg.shared and visib_from_depth:
+        return export_from_depth(model, cfg, state, models_dir, variants, weights)
     entries = []
     for variant in variants:
         module = Exported(model, VARIANTS[variant])
