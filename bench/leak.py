@@ -59,12 +59,15 @@ HELD_OUT = ("kitchen", "bedroom", "strecha_herzjesu", "statue")
 
 
 def cache_map(cache: Path, name: str, seed: int) -> SfmMap:
-    """A built scene as an SfmMap with one descriptor per point (seeded track element)."""
+    """A built scene as `load_map` reads a release: one descriptor per point (seeded track
+    element) and, where `train keypoints` extracted them, every photo's keypoint shapes."""
+    from bench.quality import scene_keypoints
     from sfmaudit.train.scene import load_scene
 
     scene = load_scene(cache / name)
     chosen = choose_track_elements(scene.sfm.track_offsets, seed)
-    return replace(scene.sfm, descriptors=scene.track_descriptors[chosen])
+    keypoints = scene_keypoints(cache, scene)
+    return replace(scene.sfm, descriptors=scene.track_descriptors[chosen], keypoints=keypoints)
 
 
 def controls(plan, gallery) -> list[dict]:

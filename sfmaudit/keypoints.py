@@ -196,9 +196,32 @@ class ArrayKeypoints:
     observed_only: bool = False
 
     def read(self, sfm, image_id: int) -> CameraKeypoints | None:
-        """The keypoints of `image_id`, None if unknown (restricted only where aligned)."""
+        """The keypoints of `image_id`, None if unknown; restricted to the observed ones by
+        their point2D indices where aligned, else by distance to the observed points'
+        projections (re-extracted keypoints of a training scene)."""
         found = self.by_image.get(image_id)
-        return found.observed(sfm, image_id) if found and self.observed_only else found
+        if found is None or not self.observed_only:
+            return found
+        if found.rows is not None:
+            return found.observed(sfm, image_id)
+        return found.select(near_observations(found.xy, sfm, image_id))
+
+
+NEAR_PX = 2.0  # an unaligned keypoint is an observation's if it lies this close to one
+
+
+def near_observations(xy: np.ndarray, sfm, image_id: int) -> np.ndarray:
+    """Mask of keypoints within NEAR_PX of a projection of a point observed in `image_id`."""
+    from scipy.spatial import cKDTree
+
+    image = sfm.images[image_id]
+    points = sfm.element_point[sfm.track_image_ids == image_id]
+    if not len(points) or not len(xy):
+        return np.zeros(len(xy), bool)
+    cam = sfm.xyz[points] @ image.cam_from_world[:, :3].T + image.cam_from_world[:, 3]
+    uv = np.asarray(sfm.cameras[image.camera_id].img_from_cam(cam), np.float64)
+    dist, _ = cKDTree(uv[np.isfinite(uv).all(1)]).query(xy, distance_upper_bound=NEAR_PX)
+    return np.isfinite(dist)
 
 
 def database_keypoints(database: Path, names: dict[int, str]) -> DatabaseKeypoints | None:

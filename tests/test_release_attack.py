@@ -151,13 +151,12 @@ def test_database_keypoints_need_shapes(tmp_path):
     assert found is None or not found.db_ids.get(1)
 
 
-def test_array_keypoints_restrict_only_when_aligned():
+def test_array_keypoints_without_a_map_image_are_unknown():
     kp = CameraKeypoints(
         np.zeros((3, 2)), np.tile(np.eye(2), (3, 1, 1)), np.ones((3, 128), np.uint8)
     )
-    store = ArrayKeypoints({1: kp}, observed_only=True)
-    assert store.read(None, 1) is kp  # not point2D-aligned: nothing to restrict by
-    assert store.read(None, 2) is None
+    store = ArrayKeypoints({1: kp})
+    assert store.read(None, 1) is kp and store.read(None, 2) is None
 
 
 @pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
@@ -248,3 +247,14 @@ def test_no_release_plans_no_patch_attacks_and_no_sift_plans_none_either():
     assert plan.variants[0].holds(plan.variants[2]) and not plan.variants[1].holds(plan.variants[0])
     off = build_plan(sfm, specs, replace(opts, release=False), gate)
     assert all(not v.patches for v in off.variants)
+
+
+def test_unaligned_keypoints_are_restricted_by_projection_as_aligned_ones_by_index():
+    sfm = _load(EXAMPLE)
+    image_id = next(iter(sfm.images))
+    every = sfm.keypoints.read(sfm, image_id)
+    aligned = every.observed(sfm, image_id)
+    unaligned = ArrayKeypoints({image_id: replace(every, rows=None)}, observed_only=True)
+    near = unaligned.read(sfm, image_id)
+    shared = {tuple(p) for p in near.xy.round(3)} & {tuple(p) for p in aligned.xy.round(3)}
+    assert len(shared) >= 0.95 * len(aligned) and len(near) <= 1.1 * len(aligned)

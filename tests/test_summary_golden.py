@@ -30,6 +30,8 @@ RUNS = {
         "3",
         "--strip",
         "color",
+        "--strip",
+        "keypoints",
         "--keep",
         "0.5",
     ],
