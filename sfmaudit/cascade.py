@@ -138,6 +138,36 @@ def _entry(raw: object, folder: Path, manifest: Path, row: int) -> ModelEntry:
     return ModelEntry(net, variant, folder / file, sha.lower(), multiple, dict(raw))
 
 
+def manifest_object(models_dir: Path | None, key: str) -> tuple[Path, dict | None, bool]:
+    """(manifest path, its top-level `key` object or None, whether the manifest exists).
+
+    For the single-file models beside the cascade ("reid", "decoder"); InputError when the
+    manifest is unreadable or `key` is not an object.
+    """
+    folder = Path(models_dir) if models_dir is not None else default_models_dir()
+    manifest = folder / MANIFEST
+    if not manifest.is_file():
+        return manifest, None, False
+    try:
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(manifest, f"not a readable JSON manifest: {e}") from None
+    raw = doc.get(key) if isinstance(doc, dict) else None
+    if raw is not None and not isinstance(raw, dict):
+        raise InputError(manifest, f'"{key}" must be an object')
+    return manifest, raw, True
+
+
+def file_and_sha(raw: dict, key: str, manifest: Path) -> tuple[Path, str]:
+    """The model file (a plain name in the manifest's folder) and sha256 of object `key`."""
+    file, sha = raw.get("file"), raw.get("sha256")
+    if not isinstance(file, str) or not file or Path(file).name != file:
+        raise InputError(manifest, f'"{key}".file must be a plain file name in the folder')
+    if not isinstance(sha, str) or len(sha) != 64:
+        raise InputError(manifest, f'"{key}".sha256 must be 64 hex digits')
+    return manifest.parent / file, sha.lower()
+
+
 def load_manifest(models_dir: Path) -> Manifest | None:
     """The manifest in `models_dir`, or None when no model is installed there."""
     path = Path(models_dir) / MANIFEST

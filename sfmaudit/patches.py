@@ -13,14 +13,13 @@ with SIFT's Gaussian window; where none reaches, the base stays.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .cascade import MANIFEST, default_models_dir, verified_session
+from .cascade import file_and_sha, manifest_object, verified_session
 from .errors import InputError
 from .keypoints import PATCH, SUPPORT, CameraKeypoints, paste_pyramid, to_window
 from .render import Crop
@@ -49,29 +48,15 @@ class DecoderEntry:
 
 def load_decoder_entry(models_dir: Path | None = None) -> DecoderEntry | None:
     """The validated "decoder" entry of the manifest; None when no decoder is installed."""
-    folder = Path(models_dir) if models_dir is not None else default_models_dir()
-    manifest = folder / MANIFEST
-    if not manifest.is_file():
-        return None
-    try:
-        doc = json.loads(manifest.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(manifest, f"not a readable JSON manifest: {e}") from None
-    raw = doc.get(DECODER_KEY) if isinstance(doc, dict) else None
+    manifest, raw, _ = manifest_object(models_dir, DECODER_KEY)
     if raw is None:
         return None
-    if not isinstance(raw, dict):
-        raise InputError(manifest, '"decoder" must be an object')
-    file, sha = raw.get("file"), raw.get("sha256")
-    if not isinstance(file, str) or not file or Path(file).name != file:
-        raise InputError(manifest, '"decoder".file must be a plain file name in the folder')
-    if not isinstance(sha, str) or len(sha) != 64:
-        raise InputError(manifest, '"decoder".sha256 must be 64 hex digits')
+    path, sha = file_and_sha(raw, DECODER_KEY, manifest)
     if raw.get("support") != SUPPORT or raw.get("patch") != PATCH:
         raise InputError(
             manifest, f'"decoder" must decode {PATCH}x{PATCH} patches over {SUPPORT:g} scales'
         )
-    return DecoderEntry(folder / file, sha.lower(), SUPPORT, PATCH, dict(raw))
+    return DecoderEntry(path, sha, SUPPORT, PATCH, dict(raw))
 
 
 class PatchDecoder:

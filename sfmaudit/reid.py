@@ -25,7 +25,6 @@ No torch here: this runs on a plain onnxruntime install, like cascade.py.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cascade import MANIFEST, default_models_dir, verified_session
+from .cascade import file_and_sha, manifest_object, verified_session
 from .errors import InputError
 from .scores import read_bgr
 from .sfmmap import SfmMap
@@ -72,28 +71,18 @@ def _positive_int(raw: dict, section: str, name: str, manifest: Path) -> int:
 
 def load_reid_entry(models_dir: Path | None = None) -> ReidEntry:
     """The validated "reid" entry of `models_dir`/manifest.json; InputError when absent or bad."""
-    folder = Path(models_dir) if models_dir is not None else default_models_dir()
-    manifest = folder / MANIFEST
-    if not manifest.is_file():
+    manifest, raw, exists = manifest_object(models_dir, REID_KEY)
+    if not exists:
         raise InputError(manifest, "no model manifest: re-identification needs the reid model")
-    try:
-        doc = json.loads(manifest.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(manifest, f"not a readable JSON manifest: {e}") from None
-    raw = doc.get(REID_KEY) if isinstance(doc, dict) else None
-    if not isinstance(raw, dict):
+    if raw is None:
         raise InputError(
             manifest,
             'no "reid" entry: export one with `python -m sfmaudit.train.export_reid --out DIR`',
         )
-    file, sha = raw.get("file"), raw.get("sha256")
-    if not isinstance(file, str) or not file or Path(file).name != file:
-        raise InputError(manifest, '"reid".file must be a plain file name in the folder')
-    if not isinstance(sha, str) or len(sha) != 64:
-        raise InputError(manifest, '"reid".sha256 must be 64 hex digits')
+    path, sha = file_and_sha(raw, REID_KEY, manifest)
     size = _positive_int(raw, "input", "size", manifest)
     dim = _positive_int(raw, "output", "dim", manifest)
-    return ReidEntry(folder / file, sha.lower(), size, dim, dict(raw))
+    return ReidEntry(path, sha, size, dim, dict(raw))
 
 
 def preprocess(image: np.ndarray, size: int) -> np.ndarray:

@@ -258,3 +258,34 @@ def test_unaligned_keypoints_are_restricted_by_projection_as_aligned_ones_by_ind
     near = unaligned.read(sfm, image_id)
     shared = {tuple(p) for p in near.xy.round(3)} & {tuple(p) for p in aligned.xy.round(3)}
     assert len(shared) >= 0.95 * len(aligned) and len(near) <= 1.1 * len(aligned)
+
+
+@pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ({"sha256": "0" * 64}, "sha256 mismatch"),
+        ({"file": "../decoder.onnx"}, "plain file name"),
+        ({"support": 8.0}, "patches over 12 scales"),
+        ("not an object", "must be an object"),
+    ],
+)
+def test_a_bad_decoder_entry_is_one_line_and_exit_2(tmp_path, entry, message):
+    import json
+    import shutil
+
+    from click.testing import CliRunner
+
+    from sfmaudit.cli import main
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(REPO / "models" / "decoder.onnx", models)
+    good = json.loads((REPO / "models" / "manifest.json").read_text())["decoder"]
+    bad = good | entry if isinstance(entry, dict) else entry
+    doc = {"format": 1, "models": [], "decoder": bad}
+    (models / "manifest.json").write_text(json.dumps(doc))
+    args = ["scan", str(EXAMPLE), "--models", str(models), "--max-cameras", "1", "--size", "128"]
+    result = CliRunner().invoke(main, [*args, "--no-reid", "-o", str(tmp_path / "r")])
+    assert result.exit_code == 2 and message in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "r").exists()
