@@ -135,5 +135,6 @@ def test_info_says_plainly_when_there_is_no_database(tmp_path):
     import json
 
     facts = json.loads(result.stdout)
-    assert facts["attributes"] == {"color": False, "descriptors": False, "photos": 0}
+    want = {"color": False, "descriptors": False, "keypoint_shapes": False, "photos": 0}
+    assert facts["attributes"] == want
     assert any("no database" in n for n in facts["notes"])

@@ -120,6 +120,7 @@ def test_bench_rows_are_complete_and_deterministic(cache, tiny, tmp_path):
         "by_scene",
         "table2",
         "table3",
+        "release",
         "reference",
         "targets",
         "validation_curves",
@@ -163,8 +164,16 @@ def test_bench_rows_are_complete_and_deterministic(cache, tiny, tmp_path):
         assert 0 <= r["accuracy"] <= 1 and 0 <= r["balanced_accuracy"] <= 1
     assert [r["visibility"] for r in doc["table3"]] == ["none", "sparse", "net"]
     assert doc["table3"][0] == quality._find(rows, "coarse", "zDC", 1.0)
-    assert len(doc["targets"]) == 4
+    assert len(doc["targets"]) == 9  # the paper's four, issue 12's five
     assert all(t["status"] in ("PASS", "MISS") for t in doc["targets"])
+    # No decoder in the tiny models: the release rows say so and measure nothing.
+    assert [r["setting"] for r in doc["release"]][:4] == [
+        "paper",
+        "release",
+        "stronger",
+        "strip keypoints",
+    ]
+    assert all(r["cameras"] == 0 and "decoder" in r["note"] for r in doc["release"])
     curves = {c["run"]: c for c in doc["validation_curves"]}
     assert set(curves) == {"visib", "coarse"}
     assert [r["step"] for r in curves["coarse"]["rows"]] == [1, 2]
@@ -185,15 +194,16 @@ def test_visibility_sweep_drops_more_with_a_wider_window_and_matches_table3(cach
         cache, models, None, size=SIZE, max_images=2, kernels=[3, 7], threads=1
     )
     rows = doc["rows"]
-    assert [r["kernel"] for r in rows] == [0, 3, 7]
-    labels = [r["labels"] for r in rows]
+    assert [r["step"] for r in rows][:3] == ["none", "VisibSparse 3×3", "VisibSparse 7×7"]
+    assert [r["step"] for r in rows][3:] == [f"VisibNet {v}" for v in ("z", "z+C", "z+D", "z+D+C")]
+    labels = [r["labels"] for r in rows[:3]]
     assert labels[0]["occluded_recall"] == 0 and labels[0]["visible_recall"] == 1
     recalls = [lab["occluded_recall"] for lab in labels]
     assert recalls == sorted(recalls) and recalls[-1] > 0  # a wider window only drops more
     kept = [lab["visible_recall"] for lab in labels]
     assert kept == sorted(kept, reverse=True)
     table3 = {r["visibility"]: r for r in _measure(cache, models)["table3"]}
-    for r, vis in zip(rows[:2], ("none", "sparse"), strict=True):
+    for r, vis in zip(rows[:2], ("none", "sparse"), strict=True):  # VisibNet rows follow
         assert r["keep_1"]["ssim"] == table3[vis]["ssim"] and r["keep_1"]["cameras"] == 2
     assert "VisibSparse 7×7" in visibility.markdown(doc)
 
@@ -213,10 +223,11 @@ def test_bench_without_models_measures_the_baseline_and_misses_every_target(cach
         for f in quality.FRACTIONS
     }
     assert len(grey) == 1
-    assert [t["status"] for t in doc["targets"]] == ["MISS"] * 4
+    assert [t["status"] for t in doc["targets"]] == ["MISS"] * 5
     assert [r["measured"] for r in doc["table2"]] == [True] + [False] * 4
+    assert all(not r["cameras"] for r in doc["release"])  # no cascade, no decoder: unmeasured
     text = quality.markdown(doc)
-    assert "No models installed" in text and "4 of 4 targets missed" in text
+    assert "No models installed" in text and "5 of 5 targets missed" in text
 
 
 def _rows(ssim: dict[str, float], base: float = 0.2) -> list[dict]:
@@ -235,11 +246,17 @@ def _rows(ssim: dict[str, float], base: float = 0.2) -> list[dict]:
 
 
 def test_targets_pass_and_miss_on_the_numbers():
-    good = {"z": 0.3, "zC": 0.4, "zD": 0.42, "zDC": 0.46}
-    assert [t["status"] for t in quality.targets(_rows(good))] == ["PASS"] * 4
+    good = {"z": 0.3, "zC": 0.4, "zD": 0.45, "zDC": 0.46}
+    paper = ["PASS"] * 4
+    issue12 = [t["status"] for t in quality.targets(_rows(good))[4:]]
+    assert [t["status"] for t in quality.targets(_rows(good))[:4]] == paper
+    assert issue12 == ["PASS", "PASS", "PASS", "PASS", "PASS"]
     bad = quality.targets(_rows(good | {"zDC": 0.41}))
-    assert [t["status"] for t in bad] == ["PASS", "MISS", "MISS", "MISS"]
-    assert "z+D 0.420 vs z+D+C 0.410" in bad[2]["detail"]
+    assert [t["status"] for t in bad][:4] == ["PASS", "MISS", "MISS", "MISS"]
+    assert "z+D 0.450 vs z+D+C 0.410" in bad[2]["detail"]
+    weak_d = quality.targets(_rows(good | {"zD": 0.38}))[4:]
+    assert [t["status"] for t in weak_d] == ["MISS", "MISS", "MISS", "PASS", "PASS"]
+    assert "z+D 0.380, z+C 0.400: -0.020" in weak_d[0]["detail"]
     worse = quality.targets(_rows(good | {"z": 0.1}))
     assert worse[0]["status"] == "MISS" and "loses z 20%, z 60%, z 100%" in worse[0]["detail"]
 
@@ -259,17 +276,20 @@ def test_gallery_rewrites_only_the_marked_section():
 
 def test_gallery_strips_come_from_spread_cameras(tmp_path):
     (tmp_path / "stale.png").write_bytes(b"")
-    rows, attack = gallery.make_gallery(tmp_path / "no-models", 2, SIZE, 0, 1, tmp_path)
-    assert attack.kind == "interpolation" and len(rows) == 2
+    rows, attack, release = gallery.make_gallery(tmp_path / "no-models", 2, SIZE, 0, 1, tmp_path)
+    assert attack.kind == "interpolation" and len(rows) == 2 and not release
     assert sorted(p.name for p in tmp_path.glob("*.png")) == sorted(
         Path(r["png"]).name for r in rows
     )
     import cv2
 
     strip = cv2.imread(str(tmp_path / Path(rows[0]["png"]).name))
-    assert strip.shape == (SIZE, 3 * SIZE + 2 * gallery.GAP, 3)
-    body = gallery.gallery_body(rows, attack, tmp_path / "no-models", _args())
-    assert "interpolation fallback" in body and body.count("| interpolation (fallback) |") == 2
+    # points | paper z+D | paper z+D+C | photo: without a decoder no release-setting panels
+    assert strip.shape == (SIZE, 4 * SIZE + 3 * gallery.GAP, 3)
+    body = gallery.gallery_body(rows, attack, tmp_path / "no-models", _args(), release)
+    assert "interpolation fallback" in body and "release setting is not shown" in body
+    assert sum(line.startswith("| view_") for line in body.splitlines()) == 2
+    assert "| paper z+D | paper z+D+C |" in body and "release z+D" not in body.split("SSIM")[-1]
 
 
 def _args():

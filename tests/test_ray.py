@@ -41,9 +41,11 @@ def project(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    """A models folder outside the package (so its bytes are shipped): zDC nets and reid."""
+    """A models folder outside the package (so its bytes are shipped): zDC nets, VisibNet, the
+    decoder and reid."""
     folder = tmp_path_factory.mktemp("models")
-    for name in ("manifest.json", "coarse_zDC.onnx", "refine_zDC.onnx", "reid_effnetlite0.onnx"):
+    names = ("manifest.json", "coarse_zDC.onnx", "refine_zDC.onnx", "reid_effnetlite0.onnx")
+    for name in (*names, "visib_depth.onnx", "decoder.onnx"):
         shutil.copy(REPO / "models" / name, folder / name)
     return folder
 

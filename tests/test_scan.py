@@ -485,7 +485,8 @@ def test_scan_strip_option_changes_the_variant(project, tmp_path):
     )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["variant"] == "zD" and summary["label"] == "no color, keep 50%"
-    assert summary["strip"] == {"color": True, "sift": False, "keep": 0.5, "seed": 0}
+    want = {"color": True, "sift": False, "keypoints": False, "keep": 0.5, "seed": 0}
+    assert summary["strip"] == want
 
 
 # ---------------------------------------------------------------- compare end to end
