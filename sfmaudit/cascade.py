@@ -242,6 +242,7 @@ class Network:
         self.inputs = [i.name for i in self.session.get_inputs()]
         outputs = [o.name for o in self.session.get_outputs()]
         self.output = "out" if "out" in outputs else outputs[0]
+        self.memo: dict = {}  # see Cascade.visibility
         self._check_inputs()
 
     def _check_inputs(self) -> None:
@@ -333,8 +334,19 @@ class Cascade:
         if self.visib is None:
             raise RuntimeError("no VisibNet loaded")
         h, w = fm.depth.shape
+        # A VisibNet that reads depth only gives every variant's attack at a view the same
+        # answer: the subset attacks reuse it instead of running the U-Net again.
+        key = None
+        if self.visib.entry.meta.get("visibility_from") == "depth":
+            key = (fm.depth.shape, hashlib.blake2b(fm.depth.tobytes(), digest_size=16).digest())
+            if key in self.visib.memo:
+                return self.visib.memo[key]
         logit = self.visib(self._padded(fm.channels(self.attrs)[None]))
-        return sigmoid(logit[0, 0, :h, :w])
+        out = sigmoid(logit[0, 0, :h, :w])
+        if key is not None:
+            self.visib.memo.clear()  # one view at a time: hold the last answer only
+            self.visib.memo[key] = out
+        return out
 
     def reconstruct(self, fm: FeatureMap, timings: dict[str, float] | None = None) -> np.ndarray:
         """(H, W, 3) image in [0, 1] from the (already visibility-filtered) feature map."""

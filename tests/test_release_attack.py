@@ -289,3 +289,24 @@ def test_a_bad_decoder_entry_is_one_line_and_exit_2(tmp_path, entry, message):
     result = CliRunner().invoke(main, [*args, "--no-reid", "-o", str(tmp_path / "r")])
     assert result.exit_code == 2 and message in result.output
     assert "Traceback" not in result.output and not (tmp_path / "r").exists()
+
+
+@pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no models shipped")
+def test_a_depth_visibnet_runs_once_per_view_for_every_variant():
+    from sfmaudit.cascade import SessionCache, load_cascade, load_manifest
+    from sfmaudit.render import render_image
+
+    manifest = load_manifest(REPO / "models")
+    if manifest.find("visib", "zDC") is None:
+        pytest.skip("no VisibNet shipped")
+    cache = SessionCache(1)
+    full = load_cascade(manifest, ("z", "D", "C"), cache, visib=True, refine=False)
+    depth = load_cascade(manifest, ("z",), cache, visib=True, refine=False)
+    sfm = _load(EXAMPLE)
+    fm = render_image(sfm, next(iter(sfm.images)), 128)
+    first = full.visibility(fm)
+    assert depth.visibility(replace(fm, sift=None, rgb=None)) is first  # reused, not rerun
+    other = render_image(sfm, list(sfm.images)[5], 128)
+    assert full.visibility(other) is not first
+    cache.get(manifest.find("visib", "zDC")).memo.clear()
+    assert np.array_equal(depth.visibility(replace(fm, sift=None, rgb=None)), first)
