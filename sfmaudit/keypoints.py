@@ -136,9 +136,11 @@ class CameraKeypoints:
         return CameraKeypoints(self.xy[keep], self.frames[keep], self.descriptors[keep], rows)
 
     def observed(self, sfm, image_id: int) -> CameraKeypoints:
-        """Only the keypoints that the map's tracks observe in `image_id` (if aligned)."""
+        """Only the keypoints that the map's tracks observe in `image_id`: by point2D index
+        where aligned, else by distance to the observed points' projections (keypoints
+        re-extracted from a training scene's photos)."""
         if self.rows is None:
-            return self
+            return self.select(near_observations(self.xy, sfm, image_id))
         wanted = sfm.track_point2D_idxs[sfm.track_image_ids == image_id]
         return self.select(np.isin(self.rows, wanted))
 
@@ -196,15 +198,9 @@ class ArrayKeypoints:
     observed_only: bool = False
 
     def read(self, sfm, image_id: int) -> CameraKeypoints | None:
-        """The keypoints of `image_id`, None if unknown; restricted to the observed ones by
-        their point2D indices where aligned, else by distance to the observed points'
-        projections (re-extracted keypoints of a training scene)."""
+        """The keypoints of `image_id`, None if unknown (`observed_only`: the observed ones)."""
         found = self.by_image.get(image_id)
-        if found is None or not self.observed_only:
-            return found
-        if found.rows is not None:
-            return found.observed(sfm, image_id)
-        return found.select(near_observations(found.xy, sfm, image_id))
+        return found.observed(sfm, image_id) if found and self.observed_only else found
 
 
 NEAR_PX = 2.0  # an unaligned keypoint is an observation's if it lies this close to one
@@ -257,21 +253,18 @@ def paste_pyramid(
     scales = frame_scales(frames)
     gain = (scales / np.median(scales)) ** -scale_power
     level = np.ceil(np.log2(np.maximum(scales * support / max_side, 1.0))).astype(int)
-    for lv in np.unique(np.minimum(level, 8)):
-        rows = np.flatnonzero(np.minimum(level, 8) == lv)
-        f = 2.0**lv
-        small = (max(1, int(np.ceil(h / f))), max(1, int(np.ceil(w / f))))
+    level = np.minimum(level, 8)
+    for lv in np.unique(level):
+        rows = np.flatnonzero(level == lv)
+        f = 2 ** int(lv)
+        small = (-(-h // f), -(-w // f))  # ceil: the coarse grid covers the whole image
         a, wt = paste_patches(
             small, pos[rows] / f, frames[rows] / f, patches[rows], support=support, gain=gain[rows]
         )
         if lv:  # back onto the full grid: pixel centres line up as in the pyramid's scaling
-            a = cv2.resize(
-                a, (int(small[1] * f), int(small[0] * f)), interpolation=cv2.INTER_LINEAR
-            )
-            wt = cv2.resize(
-                wt, (int(small[1] * f), int(small[0] * f)), interpolation=cv2.INTER_LINEAR
-            )
-            a, wt = a[:h, :w].reshape(h, w, -1), wt[:h, :w]
+            full = (int(small[1] * f), int(small[0] * f))
+            a = cv2.resize(a, full)[:h, :w].reshape(h, w, -1)
+            wt = cv2.resize(wt, full)[:h, :w]
         acc += a
         weight += wt
     return acc, weight

@@ -249,10 +249,11 @@ def _release_candidates(
     timings: dict[str, float],
 ) -> list[Candidate]:
     """The release-setting attacks at a registered camera (none if it ships no keypoints)."""
-    keypoints = sfm.keypoints.read(sfm, view.image_id)
-    if keypoints is None or not len(keypoints):
-        return []
-    decoded = None
+    keypoints = decoded = None
+    if any((points_key, p.key) not in memo for p in patches):  # else a variant did it already
+        keypoints = sfm.keypoints.read(sfm, view.image_id)
+        if keypoints is None or not len(keypoints):
+            return []
     out = []
     for patch in patches:
         key = (points_key, patch.key)
