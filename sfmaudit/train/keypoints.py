@@ -26,13 +26,14 @@ PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 FORMAT = 1
 
 
-def sift_extractor(max_features: int):
+def sift_extractor(max_features: int, one_orientation: bool = True):
     """pycolmap's CPU SIFT with `train build`'s options (one orientation per keypoint)."""
     import pycolmap
 
     options = pycolmap.FeatureExtractionOptions(num_threads=1)
     options.sift.max_num_features = max_features
-    options.sift.max_num_orientations = 1
+    if one_orientation:
+        options.sift.max_num_orientations = 1
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         return pycolmap.Sift(options, pycolmap.Device.cpu)

@@ -12,16 +12,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..errors import InputError
 from ..render import FeatureMap, zbuffer
-from ..scores import load_photo, read_bgr
+from ..scores import load_photo
+from .keypoints import extract, sift_extractor
 from .samples import UNDECIDED, VISIBLE, Sample, SampleSpec, random_window
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -39,30 +38,14 @@ class SinglePhoto:
     rgb: np.ndarray  # (N, 3) uint8
 
 
-def _extractor(max_features: int):
-    """pycolmap's CPU SIFT with `train build`'s options."""
-    import pycolmap
-
-    options = pycolmap.FeatureExtractionOptions(num_threads=1)
-    options.sift.max_num_features = max_features
-    with warnings.catch_warnings():
-        # Its successor, FeatureExtractor, returns opaque keypoint objects without a numpy view.
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return pycolmap.Sift(options, pycolmap.Device.cpu)
-
-
 def extract_photo(path: Path, sift) -> SinglePhoto:
     """Keypoints, descriptors (uint8 as COLMAP stores them) and colours of one photo."""
-    bgr = read_bgr(path)
-    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255
-    keypoints, descriptors = sift.extract(grey)
-    uv = np.asarray(keypoints, np.float32)[:, :2]
-    h, w = grey.shape
+    keypoints, desc, rgb = extract(path, sift)
+    uv = keypoints[:, :2]
+    h, w = rgb.shape[:2]
     col = np.clip(uv[:, 0].astype(int), 0, w - 1)
     row = np.clip(uv[:, 1].astype(int), 0, h - 1)
-    rgb = bgr[row, col, ::-1].copy()
-    desc = np.clip(np.round(np.asarray(descriptors) * 512), 0, 255).astype(np.uint8)
-    return SinglePhoto(path, w, h, uv, desc, rgb)
+    return SinglePhoto(path, w, h, uv, desc, rgb[row, col].copy())
 
 
 def load_singles(folder: Path, cache_dir: Path, max_features: int = 2048) -> list[SinglePhoto]:
@@ -75,7 +58,7 @@ def load_singles(folder: Path, cache_dir: Path, max_features: int = 2048) -> lis
     ).hexdigest()[:16]
     cache = cache_dir / "_single" / f"{folder.name}-{key}.npz"
     if not cache.is_file():
-        sift = _extractor(max_features)
+        sift = sift_extractor(max_features, one_orientation=False)  # as first cached
         items = [extract_photo(p, sift) for p in photos]
         cache.parent.mkdir(parents=True, exist_ok=True)
         counts = np.array([len(i.uv) for i in items])
