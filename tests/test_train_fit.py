@@ -15,7 +15,7 @@ from conftest import EXAMPLE
 
 from sfmaudit.cli import main
 from sfmaudit.scores import score
-from sfmaudit.train.export import PARITY_TOL, Exported, example_input, sha256
+from sfmaudit.train.export import PARITY_TOL, Exported, FromDepth, example_input, sha256
 from sfmaudit.train.fit import (
     FitConfig,
     Trainer,
@@ -24,6 +24,7 @@ from sfmaudit.train.fit import (
     load_checkpoint,
     presence,
 )
+from sfmaudit.train.lean import Block, BlockConv, Lean
 from sfmaudit.train.losses import ssim_loss
 from sfmaudit.train.nets import (
     VARIANTS,
@@ -340,6 +341,50 @@ def test_shared_net_exports_once_per_variant(cache, tmp_path):
     assert all(e["training"]["shared"] for e in doc["models"])
     # Each variant carries its own validation scores, not the full variant's.
     assert len({e["validation"]["mae"] for e in doc["models"]}) == 4
+
+
+def _randomised(model: InversionNet, seed: int) -> InversionNet:
+    """`model` with every parameter and BN statistic drawn at random (no zero head)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * 0.3)
+        for name, b in model.named_buffers():
+            if name.endswith("running_var"):
+                b.copy_(torch.rand(b.shape, generator=gen) + 0.5)
+            elif name.endswith("running_mean"):
+                b.copy_(torch.randn(b.shape, generator=gen) * 0.1)
+    return model.eval()
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("net", ["visib", "coarse", "refine"])
+def test_lean_export_computes_the_trained_nets_function(net, variant):
+    attrs = VARIANTS[variant]
+    model = _randomised(InversionNet(net, FULL_ATTRS, 1 / 16, shared=True, fill=True, embed=4), 1)
+    x = torch.from_numpy(example_input(attrs, 64, 128, seed=2))
+    coarse = torch.tanh(torch.randn(1, 3, 64, 128)) if net == "refine" else None
+    with torch.no_grad():
+        if net == "visib":  # from depth: any channel count in, channel 0 read
+            want, got = FromDepth(model)(x, coarse), Lean(model, ("z",), read=("z",))(x, coarse)
+        else:
+            want, got = Exported(model, attrs)(x, coarse), Lean(model, attrs)(x, coarse)
+    assert want.abs().max() > 1e-2  # a net that outputs something
+    assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_lean_skips_absent_inputs_and_refuses_a_bad_layout():
+    model = InversionNet("coarse", FULL_ATTRS, 1 / 16, shared=True, fill=True, embed=4)
+    first = model.unet.encoder[0][0]
+    assert first.in_channels == 1 + 128 + 3 + 2 + 4 + 4
+    # z alone: depth and the fills; D, C, the code and the (zero) flags dropped. With all
+    # three, the flags' constant planes fold into one plane of ones.
+    assert [w.shape[1] for w in Lean(model, ("z",)).first.weights] == [1, 4]
+    assert [w.shape[1] for w in Lean(model, FULL_ATTRS).first.weights] == [1, 128, 3, 4, 4, 1]
+    with pytest.raises(ValueError, match="blocks hold 5 channels"):
+        BlockConv(first, [Block(1), Block(4)])
+    with pytest.raises(ValueError, match="shared net with fills"):
+        Lean(InversionNet("coarse", FULL_ATTRS, 1 / 16), FULL_ATTRS)
 
 
 def test_fit_refuses_to_overwrite_a_run_and_a_bad_variant(cache, tmp_path):

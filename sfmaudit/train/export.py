@@ -1,7 +1,9 @@
 """ONNX export of trained nets into models/, with manifest.json and an onnxruntime parity check.
 
 The graph takes exactly `FeatureMap.channels(attrs)[None]` (plus "coarse" for RefineNet); depth
-normalisation and, for a shared net, the layout expansion and presence flags are inside it.
+normalisation and, for a shared net, the layout expansion and presence flags are inside it. A
+shared net with fills is exported through `lean.Lean` (the same function, without the work of
+its absent inputs); parity is always checked against the trained net's own forward.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import torch
 from torch import nn
 
 from .fit import FitConfig, load_checkpoint
+from .lean import Lean
 from .nets import (
     FULL,
     SIZE_MULTIPLE,
@@ -78,16 +81,28 @@ def example_input(attrs: tuple[str, ...], h: int, w: int, seed: int = 0) -> np.n
     return x
 
 
-def export_onnx(module: Exported, path: Path, net: str) -> None:
-    """Write `module` to `path` with dynamic H and W (multiples of 64; FromDepth: and C)."""
-    attrs = FULL if isinstance(module, FromDepth) else module.attrs
+def _any_channels(module: nn.Module) -> bool:
+    """Whether `module` reads depth from an input of any channel count (FromDepth's contract)."""
+    return isinstance(module, FromDepth) or (isinstance(module, Lean) and module.read == ("z",))
+
+
+def lean_or_exported(model: InversionNet, attrs: tuple[str, ...], from_depth: bool = False):
+    """The module to export: `Lean` where it applies, else the trained net's own forward."""
+    if model.shared and model.fill:
+        return Lean(model, ("z",), read=("z",)) if from_depth else Lean(model, attrs)
+    return FromDepth(model) if from_depth else Exported(model, attrs)
+
+
+def export_onnx(module: nn.Module, path: Path, net: str) -> None:
+    """Write `module` to `path` with dynamic H and W (multiples of 64; from depth: and C)."""
+    attrs = FULL if _any_channels(module) else module.attrs
     x = torch.from_numpy(example_input(attrs, SIZE_MULTIPLE, SIZE_MULTIPLE))
     names, args = ["features"], (x,)
     if net == "refine":
         names.append("coarse")
         args = (x, torch.zeros(1, 3, SIZE_MULTIPLE, SIZE_MULTIPLE))
     axes = {n: {2: "H", 3: "W"} for n in [*names, "out"]}
-    if isinstance(module, FromDepth):
+    if _any_channels(module):
         axes["features"][1] = "C"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
@@ -169,6 +184,7 @@ def manifest_entry(cfg: FitConfig, state: dict, variant: str, path: Path, diff: 
         },
         "validation": validation,
         "parity_max_abs_diff": diff,
+        "graph": "lean" if cfg.shared and cfg.fill else "full",  # see lean.py
     }
 
 
@@ -203,7 +219,7 @@ def export_from_depth(
     """One `visib_depth.onnx` (depth read, any channel count) listed for every variant."""
     module = FromDepth(model)
     path = models_dir / "visib_depth.onnx"
-    export_onnx(module, path, cfg.net)
+    export_onnx(lean_or_exported(model, ("z",), from_depth=True), path, cfg.net)
     if weights == "fp16":
         store_fp16(path)
     diff = max(parity(module, path, cfg.net, attrs=VARIANTS[v]) for v in variants)
@@ -253,7 +269,7 @@ def export_checkpoint(
     for variant in variants:
         module = Exported(model, VARIANTS[variant])
         path = models_dir / f"{cfg.net}_{variant}.onnx"
-        export_onnx(module, path, cfg.net)
+        export_onnx(lean_or_exported(model, VARIANTS[variant]), path, cfg.net)
         if weights == "fp16":
             store_fp16(path)
         diff = parity(module, path, cfg.net)

@@ -1,0 +1,232 @@
+"""How fast the shipped cascade runs on this CPU, and how close that is to its conv throughput.
+
+For every net of every variant in models/manifest.json, one onnxruntime thread, at the nets'
+input size of a `scan --size 512` of a 4:3 frame (192x256) and at 384x512:
+
+* the shipped (lean) graph against the trained net's full graph (the same checkpoint exported
+  through `export.Exported` / `FromDepth`, fp16 weights, into a temp folder): ms per run, the
+  ratio, and their largest output difference (images; VisibNet: probabilities);
+* its achieved GMAC/s over its Conv nodes, against the machine's conv throughput: the best of
+  a few plain 3x3 convs (64 -> 64 channels) at the same size, timed by onnxruntime in the same
+  run; the ratio is the fraction of that throughput the graph reaches.
+
+Alternating repeats, the median of --repeats; the machine is shared and noisy, so read ratios,
+not absolute times. Writes bench/results/inference.md. Needs torch (the full graphs).
+
+    python bench/inference.py [--repeats 5] [--checkpoints models/checkpoints] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import onnx  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+from onnx import helper, numpy_helper, shape_inference  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sfmaudit.cascade import load_manifest  # noqa: E402
+from sfmaudit.train.nets import VARIANTS  # noqa: E402
+
+SIZES = ((192, 256), (384, 512))
+
+
+def session(path: Path) -> ort.InferenceSession:
+    """One-thread CPU session, as a `--jobs N` worker runs it."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.enable_cpu_mem_arena = False
+    options.log_severity_level = 3
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def feeds(sess: ort.InferenceSession, attrs: tuple[str, ...], h: int, w: int) -> dict:
+    """A feature-map-like input (export.example_input) and, for RefineNet, a coarse image."""
+    from sfmaudit.train.export import example_input
+
+    out = {"features": example_input(attrs, h, w, seed=3)}
+    if len(sess.get_inputs()) == 2:
+        coarse = np.random.default_rng(4).uniform(-0.9, 0.9, (1, 3, h, w)).astype(np.float32)
+        out["coarse"] = coarse
+    return out
+
+
+def conv_macs(path: Path, feed: dict) -> float:
+    """Multiply-accumulates of the graph's Conv nodes at the shapes of `feed`."""
+    model = onnx.load(str(path))
+    for inp in model.graph.input:
+        dims = inp.type.tensor_type.shape.dim
+        for d, n in zip(dims, feed[inp.name].shape, strict=True):
+            d.Clear()
+            d.dim_value = n
+    model = shape_inference.infer_shapes(model, data_prop=True)
+    shapes = {
+        v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+        for v in [*model.graph.value_info, *model.graph.output]
+    }
+    weights = {i.name: list(i.dims) for i in model.graph.initializer}
+    total = 0.0
+    for node in model.graph.node:
+        if node.op_type != "Conv":
+            continue
+        w = node.input[1]
+        cout, cin, kh, kw = weights.get(w) or shapes[w]  # lean: sliced weights
+        _, _, oh, ow = shapes[node.output[0]]
+        total += cout * cin * kh * kw * oh * ow
+    return total
+
+
+def run_ms(sess: ort.InferenceSession, feed: dict) -> float:
+    """Milliseconds of one run."""
+    start = time.perf_counter()
+    sess.run(None, feed)
+    return (time.perf_counter() - start) * 1e3
+
+
+def peak_conv(h: int, w: int, folder: Path) -> tuple[ort.InferenceSession, dict, float]:
+    """A plain 64 -> 64 3x3 conv at h x w: session, feed, MACs."""
+    rng = np.random.default_rng(0)
+    weight = numpy_helper.from_array(rng.normal(size=(64, 64, 3, 3)).astype(np.float32), "w")
+    node = helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])
+    graph = helper.make_graph(
+        [node],
+        "conv",
+        [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 64, h, w])],
+        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 64, h, w])],
+        [weight],
+    )
+    path = folder / f"conv_{h}x{w}.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    feed = {"x": rng.normal(size=(1, 64, h, w)).astype(np.float32)}
+    return session(path), feed, 64 * 64 * 9 * h * w
+
+
+def full_graphs(checkpoints: Path, folder: Path) -> dict[tuple[str, str], Path]:
+    """The trained nets' full graphs (no lean rewrite), fp16 weights, by (net, variant)."""
+    from sfmaudit.train.export import Exported, FromDepth, export_onnx, store_fp16
+    from sfmaudit.train.fit import load_checkpoint
+
+    out = {}
+    for net in ("visib", "coarse", "refine"):
+        ckpt = checkpoints / f"{net}.pt"
+        if not ckpt.is_file():
+            continue
+        model, _, _ = load_checkpoint(ckpt)
+        model = model.float()
+        for variant, attrs in VARIANTS.items():
+            if net == "visib" and variant != "z":
+                continue  # one from-depth file serves every variant
+            module = FromDepth(model) if net == "visib" else Exported(model, attrs)
+            path = folder / f"{net}_{variant}.onnx"
+            export_onnx(module, path, net)
+            store_fp16(path)
+            out[(net, variant)] = path
+    return out
+
+
+def measure(args: argparse.Namespace) -> list[dict]:
+    """One row per (net, variant, size)."""
+    manifest = load_manifest(args.models)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-inference-") as tmp:
+        full = full_graphs(args.checkpoints, Path(tmp))
+        for h, w in SIZES:
+            conv_sess, conv_feed, conv_mac = peak_conv(h, w, Path(tmp))
+            run_ms(conv_sess, conv_feed)
+            for (net, variant), full_path in full.items():
+                entry = manifest.find(net, variant)
+                lean, ref = session(entry.path), session(full_path)
+                feed = feeds(lean, VARIANTS[variant], h, w)
+                got, want = lean.run(None, feed)[0], ref.run(None, feed)[0]
+                if net == "visib":
+                    got, want = 1 / (1 + np.exp(-got)), 1 / (1 + np.exp(-want))
+                times = {"lean": [], "full": [], "conv": []}
+                for _ in range(args.repeats):
+                    times["lean"].append(run_ms(lean, feed))
+                    times["full"].append(run_ms(ref, feed))
+                    times["conv"].append(run_ms(conv_sess, conv_feed))
+                med = {k: float(np.median(v)) for k, v in times.items()}
+                med["conv"] = min(times["conv"])  # the machine's best, not its typical
+                macs = conv_macs(entry.path, feed)
+                peak = conv_mac / med["conv"] / 1e6  # GMAC/s
+                rows.append(
+                    {
+                        "net": net,
+                        "variant": "any" if net == "visib" else variant,
+                        "size": f"{h}x{w}",
+                        "full_ms": med["full"],
+                        "lean_ms": med["lean"],
+                        "speedup": med["full"] / med["lean"],
+                        "max_diff": float(np.abs(got - want).max()),
+                        "gmacs": macs / med["lean"] / 1e6,
+                        "peak_gmacs": peak,
+                        "full_gmacs": conv_macs(full_path, feed) / 1e9,
+                    "full_rate": conv_macs(full_path, feed) / med["full"] / 1e6,
+                        "lean_gmac": macs / 1e9,
+                    }
+                )
+                print(rows[-1], flush=True)
+    return rows
+
+
+def markdown(rows: list[dict], repeats: int) -> str:
+    """bench/results/inference.md."""
+    out = [
+        "# Inference: the shipped (lean) cascade against the trained nets' full graphs",
+        "",
+        "`python bench/inference.py`: one onnxruntime thread, median of "
+        f"{repeats} alternating runs, feature-map-like inputs (`export.example_input`). "
+        "192x256 is what the nets see in `scan --size 512` of a 4:3 frame. *conv peak* is a "
+        "plain 64→64 3×3 conv at the same size, its fastest run of the same repeats; *of peak* is the "
+        "graph's Conv MACs per second over it. Shared, noisy 2-core machine: read the ratios.",
+        "",
+        "| net | variant | size | full ms | lean ms | speed-up | max diff | conv GMAC full → lean "
+        "| conv peak GMAC/s | of peak: full → lean |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['net']} | {r['variant']} | {r['size']} | {r['full_ms']:.0f} | "
+            f"{r['lean_ms']:.0f} | {r['speedup']:.2f}× | {r['max_diff']:.1e} | "
+            f"{r['full_gmacs']:.2f} → {r['lean_gmac']:.2f} | {r['peak_gmacs']:.1f} | "
+            f"{r['full_rate'] / r['peak_gmacs']:.2f} → {r['gmacs'] / r['peak_gmacs']:.2f} |"
+        )
+    small = [r for r in rows if r["size"] == "192x256"]
+    full = sum(r["full_ms"] * (3 if r["net"] == "visib" else 1) for r in small)
+    lean = sum(r["lean_ms"] * (3 if r["net"] == "visib" else 1) for r in small)
+    out += [
+        "",
+        f"All 12 nets of a four-variant scan at 192x256 (VisibNet counted per variant, as "
+        f"without its per-view memo): {full:.0f} ms full, {lean:.0f} ms lean, "
+        f"×{full / lean:.2f}.",
+    ]
+    return "\n".join(out) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--models", type=Path, default=REPO / "models")
+    p.add_argument("--checkpoints", type=Path, default=REPO / "models" / "checkpoints")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = p.parse_args()
+    rows = measure(args)
+    text = markdown(rows, args.repeats)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "inference.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
