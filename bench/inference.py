@@ -188,8 +188,9 @@ def markdown(rows: list[dict], repeats: int) -> str:
         "`python bench/inference.py`: one onnxruntime thread, median of "
         f"{repeats} alternating runs, feature-map-like inputs (`export.example_input`). "
         "192x256 is what the nets see in `scan --size 512` of a 4:3 frame. *conv peak* is a "
-        "plain 64→64 3×3 conv at the same size, its fastest run of the same repeats; *of peak* is the "
-        "graph's Conv MACs per second over it. Shared, noisy 2-core machine: read the ratios.",
+        "plain 64→64 3×3 conv at the same size, its fastest run of the same repeats; *of peak* "
+        "is the graph's Conv MACs per second over it. Shared, noisy 2-core machine: read the "
+        "ratios.",
         "",
         "| net | variant | size | full ms | lean ms | speed-up | max diff | conv GMAC full → lean "
         "| conv peak GMAC/s | of peak: full → lean |",
