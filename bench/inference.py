@@ -172,7 +172,7 @@ def measure(args: argparse.Namespace) -> list[dict]:
                         "gmacs": macs / med["lean"] / 1e6,
                         "peak_gmacs": peak,
                         "full_gmacs": conv_macs(full_path, feed) / 1e9,
-                    "full_rate": conv_macs(full_path, feed) / med["full"] / 1e6,
+                        "full_rate": conv_macs(full_path, feed) / med["full"] / 1e6,
                         "lean_gmac": macs / 1e9,
                     }
                 )
