@@ -40,14 +40,28 @@ RESULTS = REPO / "bench" / "results" / "scale"
 EXTRA_KEYPOINTS = 0.25  # untriangulated keypoints per observed one, as a real database holds
 FORMAT = 2  # bump when the written maps change, so the cache is rebuilt
 
-# Runs the child and prints its wall time and peak RSS: RUSAGE_CHILDREN covers only this child.
+# Runs the child and prints its wall time and peak RSS (RUSAGE_CHILDREN covers only this child),
+# and its peak anonymous memory, sampled every 5 ms: RSS also counts pages of files the child
+# maps (its spilled arrays), which the kernel can drop; anonymous memory it cannot.
 WRAPPER = """
 import json, resource, subprocess, sys, time
 start = time.perf_counter()
-done = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+child = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+anon = 0
+while child.poll() is None:
+    try:
+        with open(f"/proc/{child.pid}/status") as f:
+            for line in f:
+                if line.startswith("RssAnon:"):
+                    anon = max(anon, int(line.split()[1]))
+    except OSError:
+        pass
+    time.sleep(0.005)
+err = child.stderr.read()
 wall = time.perf_counter() - start
 rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-print(json.dumps({"rc": done.returncode, "wall_s": wall, "peak_mib": rss, "err": done.stderr}))
+print(json.dumps({"rc": child.returncode, "wall_s": wall, "peak_mib": rss, "anon_mib": anon / 1024,
+                  "err": err}))
 """
 
 
@@ -248,6 +262,7 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
         "info_wall_s": float(np.median([r["wall_s"] for r in infos])),
         "info_wall_runs_s": [r["wall_s"] for r in infos],
         "info_peak_mib": float(max(r["peak_mib"] for r in infos)),
+        "info_anon_mib": float(max(r["anon_mib"] for r in infos)),
         **split,
         "render": timing,
     }
@@ -344,19 +359,23 @@ def table(rows: list[dict], size: int) -> str:
         "nadir PINHOLE 1024x768 cameras, tracks = the cameras whose frame holds the point), "
         "written as a COLMAP project with a 4.x database (SIFT for every keypoint, 25 % of "
         "them untriangulated) and small JPEGs. `info`: fresh subprocess, median wall of the "
-        "runs, peak RSS. Load split measured in-process. Render: centre crop "
+        "runs, peak RSS and peak anonymous memory (sampled every 5 ms; RSS also counts the "
+        "pages of the unlinked files that hold a map's bulk arrays, `sfmaudit/spill.py`, which "
+        "the kernel can drop and re-read). Load split measured in-process. Render: centre crop "
         f"{size}², median of 3 alternating repeats per view, ours vs the sort-all baseline. "
         "Shared, noisy 2-core machine.",
         "",
-        "| map | points | cameras | observations | db MiB | info s | info peak MiB | "
-        "model read s | descriptors s | µs/point (info) | render ms | baseline ms | ratio |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| map | points | cameras | observations | db MiB | info s | info peak RSS MiB | "
+        "info peak anon MiB | model read s | descriptors s | µs/point (info) | render ms | "
+        "baseline ms | ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         t = r["render"]
         out.append(
             f"| {r['map']} | {r['points']:,} | {r['cameras']:,} | {r['observations']:,} | "
             f"{r['database_mib']:.0f} | {r['info_wall_s']:.2f} | {r['info_peak_mib']:.0f} | "
+            f"{r.get('info_anon_mib', float('nan')):.0f} | "
             f"{r['model_read_s']:.2f} | {r['descriptors_s']:.2f} | "
             f"{r['info_wall_s'] / r['points'] * 1e6:.2f} | {t['median_ours_s'] * 1e3:.1f} | "
             f"{t['median_baseline_s'] * 1e3:.1f} | {t['median_ratio']:.1f}× |"

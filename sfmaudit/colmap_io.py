@@ -9,16 +9,19 @@ images are parsed straight into arrays; pycolmap only builds the Camera objects.
 
 from __future__ import annotations
 
+import os
 import re
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pycolmap
 
 from .errors import InputError
+from .spill import chunks, frozen, release, spilled
 
 _POINT_HEAD = 51  # uint64 id, 3 double xyz, 3 uint8 rgb, double error, uint64 track length
 _U64 = struct.Struct("<Q")
@@ -26,6 +29,7 @@ _CAMERA_HEAD = struct.Struct("<IiQQ")  # camera_id, model_id, width, height
 _IMAGE_HEAD = 64  # uint32 image_id, 4 double quaternion, 3 double translation, uint32 camera_id
 _IMAGE_MIN = _IMAGE_HEAD + 1 + 8  # a record with an empty name and no points2D
 _POINT2D = 24  # double x, double y, int64 point3D_id
+_CHUNK_BYTES = 4 << 20  # streaming readers hold about this much of a file at a time
 MODEL_FILES = ("cameras", "images", "points3D")
 
 
@@ -96,12 +100,13 @@ def _read(path: Path) -> bytes:
         raise InputError(path, f"cannot read ({e.strerror or e})") from None
 
 
-def _count(data: bytes, path: Path, what: str, min_record: int) -> int:
-    """The record count at the head of a binary file, refused when the file cannot hold it."""
+def _count(data: bytes, path: Path, what: str, min_record: int, size: int | None = None) -> int:
+    """The record count at the head of a binary file (of `size` bytes, default all of `data`),
+    refused when the file cannot hold it."""
     if len(data) < 8:
         raise InputError(path, f"truncated: no {what} count")
     (n,) = _U64.unpack_from(data, 0)
-    room = (len(data) - 8) // min_record
+    room = ((len(data) if size is None else size) - 8) // min_record
     if n > room:
         raise InputError(path, f"truncated or corrupt: header says {n} {what}s, room for {room}")
     return n
@@ -113,43 +118,105 @@ def _end(path: Path, off: int, size: int, what: str) -> None:
         raise InputError(path, f"{size - off} trailing bytes after the last {what}")
 
 
-def read_points3D_bin(path: Path) -> PointArrays:
-    """Parse points3D.bin, raising InputError on truncation or trailing bytes."""
-    data = _read(path)
-    n = _count(data, path, "point", _POINT_HEAD)
-    starts = np.empty(n, np.int64)
-    lengths = np.empty(n, np.int64)
-    off, size = 8, len(data)
-    for i in range(n):  # records have variable length: only this walk is sequential
-        if off + _POINT_HEAD > size:
+def _open(path: Path):
+    """`path` opened for binary reading, an OSError as an InputError."""
+    try:
+        return open(path, "rb")
+    except OSError as e:
+        raise InputError(path, f"cannot read ({e.strerror or e})") from None
+
+
+def _walk_points(
+    data: bytes, base: int, size: int, path: Path, i: int, n: int
+) -> tuple[list[int], list[int], int]:
+    """Starts and track lengths of the whole point records in `data` (file offset `base`),
+    from point `i`; checks each against the file's `size`. Returns them and the bytes used."""
+    starts, lengths, off = [], [], 0
+    have, room, head = len(data), size - base, _POINT_HEAD
+    unpack = _U64.unpack_from
+    while i < n:
+        if off + head > room:
             raise InputError(path, f"truncated in point {i + 1} of {n}")
-        length = _U64.unpack_from(data, off + 43)[0]
-        if length > (size - off - _POINT_HEAD) // 8:
+        if off + head > have:
+            break
+        length = unpack(data, off + 43)[0]
+        if length > (room - off - head) // 8:
             raise InputError(path, f"truncated in the track of point {i + 1} of {n}")
-        starts[i], lengths[i] = off, length
-        off += _POINT_HEAD + 8 * length
-    _end(path, off, size, "point")
-    buf = np.frombuffer(data, np.uint8)
-    # A byte mask, not index arrays: an int64 index per byte would cost 8x the file in memory.
-    # Runs: the 8-byte count, then per point its 51-byte head and its 8-byte track elements.
-    runs = np.empty(2 * n + 1, np.int64)
-    runs[0], runs[1::2], runs[2::2] = 8, _POINT_HEAD, 8 * lengths
-    in_head = np.repeat(np.arange(2 * n + 1) % 2 == 1, runs)
-    head = buf[in_head].reshape(n, _POINT_HEAD)
-    in_head[:8] = True  # the point count is no track either
+        end = off + head + 8 * length
+        if end > have:
+            break
+        starts.append(off)
+        lengths.append(length)
+        off = end
+        i += 1
+    return starts, lengths, off
+
+
+def _parse_points(data: bytes, used: int, lengths: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Heads (k, 51) and track elements (E, 2) of the k records filling data[:used]."""
+    buf = np.frombuffer(data, np.uint8, used)
+    k = len(lengths)
+    # A byte mask, not index arrays: an int64 index per byte would cost 8x the bytes in memory.
+    runs = np.empty(2 * k, np.int64)
+    runs[0::2], runs[1::2] = _POINT_HEAD, 8 * lengths
+    in_head = np.repeat(np.arange(2 * k) % 2 == 0, runs)
+    head = buf[in_head].reshape(k, _POINT_HEAD)
     elements = buf[~in_head].view("<u4").reshape(-1, 2)
-    del in_head
-    offsets = np.zeros(n + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
+    return head, elements
+
+
+def read_points3D_bin(path: Path) -> PointArrays:
+    """Parse points3D.bin chunk by chunk into spilled arrays, raising InputError on truncation
+    or trailing bytes; memory beyond the arrays is one chunk, whatever the map's size."""
+    with _open(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        n = _count(f.read(8), path, "point", _POINT_HEAD, size)
+        track_bytes = size - 8 - _POINT_HEAD * n
+        e_max = track_bytes // 8
+        ids, xyz = spilled(n, np.int64), spilled((n, 3), np.float64)
+        rgb, error = spilled((n, 3), np.uint8), spilled(n, np.float64)
+        offsets = spilled(n + 1, np.int64)
+        image_ids, point2D_idxs = spilled(e_max, np.int64), spilled(e_max, np.int64)
+        i, e, base, data = 0, 0, 8, b""
+        while i < n:
+            starts, lengths, used = _walk_points(data, base, size, path, i, n)
+            if not starts:  # the next record is longer than what is buffered: read on
+                need = _POINT_HEAD + 8 * _next_length(data)
+                data += f.read(max(_CHUNK_BYTES, need - len(data)))
+                continue
+            lens = np.asarray(lengths, np.int64)
+            head, elements = _parse_points(data, used, lens)
+            k, m = len(lens), len(elements)
+            ids[i : i + k] = head[:, 0:8].copy().view("<u8").ravel()
+            xyz[i : i + k] = head[:, 8:32].copy().view("<f8").reshape(k, 3)
+            rgb[i : i + k] = head[:, 32:35]
+            error[i : i + k] = head[:, 35:43].copy().view("<f8").ravel()
+            np.cumsum(lens, out=offsets[i + 1 : i + k + 1])
+            offsets[i + 1 : i + k + 1] += e
+            image_ids[e : e + m] = elements[:, 0]
+            point2D_idxs[e : e + m] = elements[:, 1]
+            for a in (ids, xyz, rgb, error, offsets):
+                release(a[i : i + k + 1])
+            for a in (image_ids, point2D_idxs):
+                release(a[e : e + m])
+            i, e, base, data = i + k, e + m, base + used, data[used:]
+            if i < n and len(data) < _CHUNK_BYTES:
+                data += f.read(_CHUNK_BYTES)
+        _end(path, base, size, "point")
     return PointArrays(
-        point3D_ids=head[:, 0:8].copy().view("<u8").ravel().astype(np.int64),
-        xyz=head[:, 8:32].copy().view("<f8").reshape(n, 3),
-        rgb=head[:, 32:35].copy(),
-        error=head[:, 35:43].copy().view("<f8").ravel(),
-        track_offsets=offsets,
-        track_image_ids=elements[:, 0].astype(np.int64),
-        track_point2D_idxs=elements[:, 1].astype(np.int64),
+        point3D_ids=frozen(ids),
+        xyz=frozen(xyz),
+        rgb=frozen(rgb),
+        error=frozen(error),
+        track_offsets=frozen(offsets),
+        track_image_ids=frozen(image_ids[:e]),
+        track_point2D_idxs=frozen(point2D_idxs[:e]),
     )
+
+
+def _next_length(data: bytes) -> int:
+    """Track length of the record at the start of `data` (0 if its head is not all there)."""
+    return _U64.unpack_from(data, 43)[0] if len(data) >= _POINT_HEAD else 0
 
 
 def _gather(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
@@ -199,16 +266,24 @@ def read_points3D(model_dir: Path, fmt: str) -> PointArrays:
         points = read_points3D_bin(path) if fmt == "bin" else read_points3D_txt(path)
     except OSError as e:
         raise InputError(path, f"cannot read ({e.strerror})") from None
-    bad = ~np.isfinite(points.xyz).all(axis=1)
-    if bad.any():
+    bad, first, increasing, last = 0, None, True, None
+    for part in chunks(len(points.point3D_ids)):
+        ids, xyz = points.point3D_ids[part], points.xyz[part]
+        wrong = ~np.isfinite(xyz).all(axis=1)
+        if wrong.any():
+            bad += int(wrong.sum())
+            first = ids[wrong][0] if first is None else first
+        # COLMAP writes ids in increasing order: then no sort is needed to rule out duplicates.
+        steps = np.diff(ids, prepend=ids[:1] - 1 if last is None else last)
+        increasing = increasing and bool((steps > 0).all())
+        last = ids[-1:]
+        release(ids)
+        release(xyz)
+    if bad:
         raise InputError(
-            path,
-            f"{int(bad.sum())} points have non-finite coordinates "
-            f"(first: point3D_id {points.point3D_ids[bad][0]})",
+            path, f"{bad} points have non-finite coordinates (first: point3D_id {first})"
         )
-    ids = points.point3D_ids
-    # COLMAP writes ids in increasing order: then no sort is needed to rule out duplicates.
-    if not (np.diff(ids) > 0).all() and len(np.unique(ids)) != len(ids):
+    if not increasing and len(np.unique(points.point3D_ids)) != len(points.point3D_ids):
         raise InputError(path, "duplicate point3D_id")
     return points
 
@@ -248,54 +323,74 @@ def read_cameras_bin(path: Path) -> dict[int, pycolmap.Camera]:
     return cameras
 
 
-def _walk_images(data: bytes, path: Path, n: int) -> tuple[list[int], list[int], list[int]]:
-    """Record starts, name ends (the NUL) and points2D counts of the n images in images.bin."""
-    starts, name_ends, counts = [], [], []
-    off, size = 8, len(data)
+def _walk_images(
+    f: BinaryIO, path: Path, n: int, size: int
+) -> tuple[list[bytes], list[bytes], list[int], list[int]]:
+    """Heads, names, points2D file offsets and counts of the n images in images.bin (open as
+    `f`, of `size` bytes), seeking past the points2D."""
+    heads, names, at, counts = [], [], [], []
+    off = 8
     for i in range(n):  # names have variable length: only this walk is sequential
         where = f"image {i + 1} of {n}"
         if off + _IMAGE_HEAD > size:
             raise InputError(path, f"truncated in {where} (pose)")
-        end = data.find(b"\0", off + _IMAGE_HEAD)
+        f.seek(off)
+        record = f.read(_IMAGE_HEAD + 256)
+        end = record.find(b"\0", _IMAGE_HEAD)
+        while end < 0:  # a long name: read on
+            more = f.read(1 << 16)
+            if not more:
+                break
+            record += more
+            end = record.find(b"\0", len(record) - len(more))
         if end < 0:
             raise InputError(path, f"truncated in {where} (name: no terminator)")
+        end += off
         if end + 9 > size:
             raise InputError(path, f"truncated in {where} (points2D count)")
-        (count,) = _U64.unpack_from(data, end + 1)
+        f.seek(end + 1)
+        (count,) = _U64.unpack(f.read(8))
         if count > (size - end - 9) // _POINT2D:
             raise InputError(path, f"truncated in {where} (points2D: {count} declared)")
-        starts.append(off)
-        name_ends.append(end)
+        heads.append(record[:_IMAGE_HEAD])
+        names.append(record[_IMAGE_HEAD : end - off])
+        at.append(end + 9)
         counts.append(count)
         off = end + 9 + _POINT2D * count
     _end(path, off, size, "image")
-    return starts, name_ends, counts
+    return heads, names, at, counts
 
 
 def read_images_bin(path: Path) -> ImageArrays:
-    """Parse images.bin: counts, name terminators and size checked before anything is read."""
-    data = _read(path)
-    n = _count(data, path, "image", _IMAGE_MIN)
-    starts, name_ends, counts = _walk_images(data, path, n)
-    offsets = np.zeros(n + 1, np.int64)
-    np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
-    xy = np.empty((int(offsets[-1]), 2), np.float32)
-    point3D_ids = np.empty(int(offsets[-1]), np.int64)
-    for k, (end, count) in enumerate(zip(name_ends, counts, strict=True)):
-        lo, hi = offsets[k], offsets[k + 1]
-        xy[lo:hi] = np.frombuffer(data, "<f8", 3 * count, end + 9).reshape(count, 3)[:, :2]
-        point3D_ids[lo:hi] = np.frombuffer(data, "<i8", 3 * count, end + 9)[2::3]
-    head = _gather(np.frombuffer(data, np.uint8), np.asarray(starts, np.int64), _IMAGE_HEAD)
+    """Parse images.bin: counts, name terminators and size checked before anything is read;
+    keypoints go image by image into spilled arrays."""
+    with _open(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        n = _count(f.read(8), path, "image", _IMAGE_MIN, size)
+        heads, names, at, counts = _walk_images(f, path, n, size)
+        offsets = np.zeros(n + 1, np.int64)
+        np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
+        xy = spilled((int(offsets[-1]), 2), np.float32)
+        point3D_ids = spilled(int(offsets[-1]), np.int64)
+        for k, (start, count) in enumerate(zip(at, counts, strict=True)):
+            lo, hi = offsets[k], offsets[k + 1]
+            f.seek(start)
+            rows = np.frombuffer(f.read(_POINT2D * count), "<f8").reshape(count, 3)
+            xy[lo:hi] = rows[:, :2]
+            point3D_ids[lo:hi] = rows.view("<i8")[:, 2]
+            release(xy[lo:hi])
+            release(point3D_ids[lo:hi])
+    head = np.frombuffer(b"".join(heads), np.uint8).reshape(n, _IMAGE_HEAD)
     poses = head[:, 4:60].copy().view("<f8")
     return ImageArrays(
         image_ids=head[:, 0:4].copy().view("<u4").ravel().astype(np.int64),
         camera_ids=head[:, 60:64].copy().view("<u4").ravel().astype(np.int64),
         quaternions=poses[:, :4],
         translations=poses[:, 4:],
-        names=[data[s + _IMAGE_HEAD : e] for s, e in zip(starts, name_ends, strict=True)],
+        names=names,
         points2D_offsets=offsets,
-        points2D_xy=xy,
-        points2D_point3D_ids=point3D_ids,
+        points2D_xy=frozen(xy),
+        points2D_point3D_ids=frozen(point3D_ids),
     )
 
 
@@ -460,19 +555,23 @@ def _keypoint_counts(images: ImageArrays, image_ids: np.ndarray) -> np.ndarray:
 
 def check_tracks(path: Path, points: PointArrays, images: ImageArrays) -> None:
     """Every track element must name an image of the model and one of that image's keypoints."""
-    counts = _keypoint_counts(images, points.track_image_ids)
-    unknown = counts < 0
-    if unknown.any():
-        image_id = points.track_image_ids[unknown][0]
-        raise InputError(path, f"a track refers to image_id {image_id}, absent from the images")
-    beyond = points.track_point2D_idxs >= counts
-    if beyond.any():
-        e = int(np.flatnonzero(beyond)[0])
-        raise InputError(
-            path,
-            f"a track refers to keypoint {points.track_point2D_idxs[e]} of image_id "
-            f"{points.track_image_ids[e]}, which has {counts[e]}",
-        )
+    for part in chunks(len(points.track_image_ids)):
+        image_ids, idxs = points.track_image_ids[part], points.track_point2D_idxs[part]
+        counts = _keypoint_counts(images, image_ids)
+        unknown = counts < 0
+        if unknown.any():
+            image_id = image_ids[unknown][0]
+            raise InputError(path, f"a track refers to image_id {image_id}, absent from the images")
+        beyond = idxs >= counts
+        if beyond.any():
+            e = int(np.flatnonzero(beyond)[0])
+            raise InputError(
+                path,
+                f"a track refers to keypoint {idxs[e]} of image_id {image_ids[e]}, which has "
+                f"{counts[e]}",
+            )
+        release(image_ids)
+        release(idxs)
 
 
 def check_present(model_dir: Path, fmt: str) -> None:

@@ -15,6 +15,7 @@ from . import database as db
 from .colmap_io import ColmapModel, PointArrays, check_tracks, read_model, read_points3D
 from .errors import InputError, shorten
 from .keypoints import ArrayKeypoints, DatabaseKeypoints, database_keypoints
+from .spill import chunks, frozen, release, spilled
 
 if TYPE_CHECKING:
     from .source import MapSource
@@ -75,7 +76,14 @@ class SfmMap:
     def element_point(self) -> np.ndarray:
         """Point index of every track element (computed once per map: re-identification and
         localisation ask for it at every camera)."""
-        return np.repeat(np.arange(self.num_points), self.track_lengths)
+        offsets = self.track_offsets
+        out = spilled(int(offsets[-1]), np.int64)
+        for part in chunks(self.num_points):
+            lo, hi = offsets[part.start], offsets[part.stop]
+            lengths = np.diff(offsets[part.start : part.stop + 1])
+            out[lo:hi] = np.repeat(np.arange(part.start, part.stop), lengths)
+            release(out[lo:hi])
+        return frozen(out)
 
     @property
     def attributes(self) -> tuple[str, ...]:
@@ -94,14 +102,33 @@ class SfmMap:
 
 def _has_colour(rgb: np.ndarray) -> bool:
     """COLMAP always writes a colour; one shared value everywhere means it carries none."""
-    return len(rgb) > 0 and bool((rgb != rgb[0]).any())
+    for part in chunks(len(rgb)):
+        if (rgb[part] != rgb[0]).any():
+            return True
+        release(rgb[part])
+    return False
+
+
+def _mean(values: np.ndarray) -> float:
+    """Mean of a (spilled) array, chunk by chunk (NaN if empty)."""
+    total = 0.0
+    for part in chunks(len(values)):
+        total += float(values[part].sum())
+        release(values[part])
+    return total / len(values) if len(values) else float("nan")
 
 
 def choose_track_elements(offsets: np.ndarray, seed: int) -> np.ndarray:
     """One element index per point, uniform over its track and fixed by `seed`."""
-    lengths = np.diff(offsets)
-    u = np.random.default_rng(seed).random(len(lengths))
-    return offsets[:-1] + np.minimum((u * lengths).astype(np.int64), np.maximum(lengths - 1, 0))
+    rng = np.random.default_rng(seed)
+    out = spilled(len(offsets) - 1, np.int64)
+    for part in chunks(len(out)):  # the generator's stream is the same drawn in chunks
+        lo = offsets[part.start : part.stop + 1]
+        lengths = np.diff(lo)
+        u = rng.random(len(lengths))
+        out[part] = lo[:-1] + np.minimum((u * lengths).astype(np.int64), np.maximum(lengths - 1, 0))
+        release(out[part])
+    return out
 
 
 def camera_problem(camera: pycolmap.Camera) -> str | None:
@@ -203,36 +230,106 @@ def _descriptors(
     if not counts:
         return None, f"database {path.name} holds no SIFT descriptors"
     chosen = _avoid(points, choose_track_elements(points.track_offsets, seed), missing)
-    rows = np.flatnonzero(np.diff(points.track_offsets) > 0)
-    image_ids = points.track_image_ids[chosen[rows]]
-    kp_idxs = points.track_point2D_idxs[chosen[rows]]
-    # Points grouped by the image their chosen element is in: each image's blob is read once.
-    order = np.argsort(image_ids)
-    ordered = image_ids[order]
-    starts = np.flatnonzero(np.diff(ordered, prepend=-1))  # ids are >= 0: the first one starts
-    split = np.split(order, starts[1:]) if len(order) else []
-    groups = dict(zip(ordered[starts].tolist(), split, strict=True))
+    image_of, kp_of = _chosen_keypoints(points, chosen)
+    tops = _image_tops(image_of, kp_of)
     for image_id in missing:  # seen by no other image: no descriptor to give (zeros)
-        groups.pop(image_id, None)
-    for image_id, group in groups.items():
+        tops.pop(image_id, None)
+    for image_id, (_, top) in tops.items():
         if image_id not in to_db:
             raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
         count = counts.get(to_db[image_id])
         if count is None:
             raise InputError(path, f"no descriptors for image '{names[image_id]}'")
-        top = int(kp_idxs[group].max())
         if top >= count:
             raise InputError(
                 path,
                 f"image '{names[image_id]}' has {count} descriptors, the model "
                 f"references keypoint {top}",
             )
-    out = np.zeros((len(chosen), 128), np.uint8)
-    by_db = {to_db[i]: group for i, group in groups.items()}
+    grouped, spans = _group_by_image(image_of, {i: n for i, (n, _) in tops.items()})
+    out = spilled((len(chosen), 128), np.uint8)
+    by_db = {to_db[i]: span for i, span in spans.items()}
     for db_id, table in db.iter_descriptors(path, sorted(by_db)):
-        group = by_db[db_id]
-        out[rows[group]] = table[kp_idxs[group]]
-    return out, None
+        lo, hi = by_db[db_id]
+        rows = grouped[lo:hi]
+        out[rows] = table[kp_of[rows]]
+    # Written pages stay mapped until here: releasing them image by image would fault every
+    # page in again for each image whose points share it (3x slower on a 1 M-point map).
+    for a in (out, grouped, kp_of):
+        release(a)
+    return frozen(out), None
+
+
+def _chosen_keypoints(points: PointArrays, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Image id and keypoint index of each point's chosen track element (-1: empty track)."""
+    image_of, kp_of = spilled(len(chosen), np.int64), spilled(len(chosen), np.int64)
+    last = max(len(points.track_image_ids) - 1, 0)
+    for part in chunks(len(chosen)):
+        has = np.diff(points.track_offsets[part.start : part.stop + 1]) > 0
+        e = np.minimum(chosen[part], last)
+        if len(points.track_image_ids):
+            image_of[part] = np.where(has, points.track_image_ids[e], -1)
+            kp_of[part] = np.where(has, points.track_point2D_idxs[e], -1)
+        else:
+            image_of[part] = kp_of[part] = -1
+        release(image_of[part])
+        release(kp_of[part])
+        release(points.track_image_ids)  # read at random: any page may have been touched
+        release(points.track_point2D_idxs)
+    return image_of, kp_of
+
+
+def _runs(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stable order of `ids`, and the start and value of each run of equal ids in that order."""
+    order = np.argsort(ids, kind="stable")
+    ordered = ids[order]
+    starts = np.flatnonzero(np.diff(ordered, prepend=ordered[:1] - 1)) if len(ids) else order
+    return order, starts, ordered[starts]
+
+
+def _image_tops(image_of: np.ndarray, kp_of: np.ndarray) -> dict[int, tuple[int, int]]:
+    """image_id -> (points whose chosen element it holds, largest keypoint index), by id."""
+    out: dict[int, tuple[int, int]] = {}
+    for part in chunks(len(image_of)):
+        ids, kps = image_of[part], kp_of[part]
+        valid = ids >= 0
+        order, starts, values = _runs(ids[valid])
+        if not len(values):
+            continue
+        counts = np.diff(np.append(starts, len(order)))
+        tops = np.maximum.reduceat(kps[valid][order], starts)
+        for i, n, t in zip(values.tolist(), counts.tolist(), tops.tolist(), strict=True):
+            had = out.get(i, (0, -1))
+            out[i] = (had[0] + n, max(had[1], t))
+    return dict(sorted(out.items()))
+
+
+def _group_by_image(
+    image_of: np.ndarray, counts: dict[int, int]
+) -> tuple[np.ndarray, dict[int, tuple[int, int]]]:
+    """Point rows grouped by the image of their chosen element (a counting sort, chunk by
+    chunk), and each image's span in that array; images not in `counts` are left out."""
+    ids = np.asarray(sorted(counts), np.int64)
+    sizes = np.asarray([counts[i] for i in ids.tolist()], np.int64)
+    begin = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    cursor = begin[:-1].copy()
+    grouped = spilled(int(begin[-1]), np.int64)
+    for part in chunks(len(image_of)):
+        chunk = image_of[part]
+        dense = np.searchsorted(ids, chunk) if len(ids) else np.zeros(len(chunk), np.int64)
+        inside = (chunk >= 0) & (dense < len(ids))
+        inside[inside] = ids[dense[inside]] == chunk[inside]
+        rows = np.flatnonzero(inside)
+        order, starts, values = _runs(dense[rows])
+        if not len(values):
+            continue
+        sizes_here = np.diff(np.append(starts, len(order)))
+        rank = np.arange(len(order)) - np.repeat(starts, sizes_here)
+        grouped[cursor[np.repeat(values, sizes_here)] + rank] = part.start + rows[order]
+        cursor[values] += sizes_here
+        release(grouped)
+    spans = {int(i): (int(begin[k]), int(begin[k + 1])) for k, i in enumerate(ids.tolist())}
+    return frozen(grouped), spans
 
 
 def _avoid(points: PointArrays, chosen: np.ndarray, images: set[int]) -> np.ndarray:
@@ -285,7 +382,7 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
         images=images,
         source=source,
         notes=tuple(notes),
-        mean_reprojection_error=float(np.mean(points.error)),
+        mean_reprojection_error=_mean(points.error),
         keypoints=keypoints,
     )
 
@@ -302,9 +399,38 @@ def _unusable_note(sfm: SfmMap) -> list[str]:
     ]
 
 
+def _length_histogram(offsets: np.ndarray) -> np.ndarray:
+    """Number of points of each track length, chunk by chunk."""
+    out = np.zeros(1, np.int64)
+    for part in chunks(len(offsets) - 1):
+        counts = np.bincount(np.diff(offsets[part.start : part.stop + 1]))
+        if len(counts) > len(out):
+            out = np.concatenate([out, np.zeros(len(counts) - len(out), np.int64)])
+        out[: len(counts)] += counts
+    return out
+
+
+def _length_stats(histogram: np.ndarray) -> dict:
+    """Mean, median, min and max track length from their histogram (zeros without points)."""
+    n = int(histogram.sum())
+    if n == 0:
+        return {"mean": 0.0, "median": 0.0, "min": 0, "max": 0}
+    lengths = np.arange(len(histogram))
+    below = np.cumsum(histogram)
+    middle = [int(np.searchsorted(below, k, side="right")) for k in ((n - 1) // 2, n // 2)]
+    present = np.flatnonzero(histogram)
+    return {
+        "mean": float((lengths * histogram).sum() / n),
+        "median": float(sum(middle) / 2),
+        "min": int(present[0]),
+        "max": int(present[-1]),
+    }
+
+
 def map_facts(sfm: SfmMap) -> dict:
     """Plain facts about a map, for `info` and for reports."""
-    lengths = sfm.track_lengths
+    histogram = _length_histogram(sfm.track_offsets)
+    observations = int(sfm.track_offsets[-1] - sfm.track_offsets[0])
     models = Counter(f"{c.model.name} {c.width}x{c.height}" for c in sfm.cameras.values())
     photos = sum(sfm.photo_path(im) is not None for im in sfm.images.values())
     error = sfm.mean_reprojection_error
@@ -322,14 +448,9 @@ def map_facts(sfm: SfmMap) -> dict:
             "keypoint_shapes": sfm.keypoints is not None,
             "photos": photos,
         },
-        "track_length": {
-            "mean": float(lengths.mean()) if len(lengths) else 0.0,
-            "median": float(np.median(lengths)) if len(lengths) else 0.0,
-            "min": int(lengths.min()) if len(lengths) else 0,
-            "max": int(lengths.max()) if len(lengths) else 0,
-        },
-        "observations": int(lengths.sum()),
-        "mean_observations_per_image": float(lengths.sum() / max(len(sfm.images), 1)),
+        "track_length": _length_stats(histogram),
+        "observations": observations,
+        "mean_observations_per_image": float(observations / max(len(sfm.images), 1)),
         "mean_reprojection_error": None if error is None or not np.isfinite(error) else error,
         "notes": list(sfm.notes) + _unusable_note(sfm),
     }

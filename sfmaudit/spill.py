@@ -1,0 +1,84 @@
+"""Arrays backed by unlinked temp files: a map's bulk lives in the page cache, not the heap.
+
+A million-point map holds ~300 MB of arrays (tracks, keypoints, one descriptor per point). Kept
+on the heap they grow the process with the map; mapped from a file they are clean pages the
+kernel can drop and re-read, so the scan's own memory stays what one camera needs. The file is
+unlinked as soon as it is mapped: nothing is left behind, whatever way the process ends, and
+forked workers share the pages. Readers fill them chunk by chunk and `release` the pages
+written, so filling never holds more than a chunk either.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import mmap
+import os
+import tempfile
+from collections.abc import Iterator
+
+import numpy as np
+
+MIN_BYTES = 1 << 20  # smaller arrays stay on the heap: a mapping per tiny array costs more
+CHUNK = 1 << 18  # elements per pass of the chunked loops over a map's arrays
+
+
+def _fixed_mmap_threshold(limit: int = 1 << 20) -> None:
+    """glibc raises its mmap threshold after each large free, so chunk buffers would come from
+    the heap and stay there; a fixed threshold gives every freed chunk back to the system."""
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: its own policy holds
+        ctypes.CDLL("libc.so.6").mallopt(-3, limit)  # M_MMAP_THRESHOLD
+
+
+_fixed_mmap_threshold()
+
+
+def chunks(n: int, size: int = CHUNK) -> Iterator[slice]:
+    """Consecutive slices covering range(n), `size` long (the last shorter)."""
+    for start in range(0, n, size):
+        yield slice(start, min(start + size, n))
+
+
+def spilled(shape: tuple[int, ...] | int, dtype: np.dtype | type) -> np.ndarray:
+    """A zeroed, writable array of `shape` in an unlinked temp file ($TMPDIR), or on the heap."""
+    shape = (shape,) if isinstance(shape, int) else tuple(shape)
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes < MIN_BYTES:
+        return np.zeros(shape, dtype)
+    fd, path = tempfile.mkstemp(prefix="sfmaudit-spill-")
+    try:
+        os.unlink(path)
+        os.ftruncate(fd, nbytes)
+        buf = mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+    finally:
+        os.close(fd)
+    return np.frombuffer(buf, dtype).reshape(shape)
+
+
+def _mapping(a: np.ndarray) -> mmap.mmap | None:
+    """The mmap under `a`, if it is (a view of) a spilled array."""
+    base = a
+    while isinstance(base, np.ndarray):
+        base = base.base
+    if isinstance(base, memoryview):
+        base = base.obj
+    return base if isinstance(base, mmap.mmap) else None
+
+
+def release(a: np.ndarray) -> None:
+    """Drop the resident pages of spilled `a` (written data stays in the file); else no-op."""
+    buf = _mapping(a)
+    if buf is None or not hasattr(mmap, "MADV_DONTNEED") or a.size == 0:
+        return
+    start = a.__array_interface__["data"][0] - np.frombuffer(buf, np.uint8).ctypes.data
+    page = mmap.PAGESIZE
+    lo = start // page * page
+    hi = min(len(buf), start + a.nbytes)
+    buf.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+
+
+def frozen(a: np.ndarray) -> np.ndarray:
+    """`a`, read-only from here on (a map is frozen once read)."""
+    a.flags.writeable = False
+    return a
