@@ -16,6 +16,7 @@ import numpy as np
 import pycolmap
 
 from .sfmmap import SfmMap
+from .spill import CHUNK, chunks, frozen, release, spilled
 
 _MIN_DEPTH = 1e-6
 _FOLD_TOL = 1e-3  # relative slack on the frame's largest normalised radius
@@ -248,24 +249,52 @@ def _build_chunks(xyz: np.ndarray) -> _Chunks:
 
 
 def _chunk_runs(xyz: np.ndarray) -> _Chunks:
-    """_build_chunks without the floating-point error state."""
-    finite = np.isfinite(xyz).all(axis=1)
-    kept = np.flatnonzero(finite)
-    points = xyz[kept] if len(kept) else np.zeros((1, 3))
-    lo = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - lo, 1e-300)
-    cells = ((points - lo) * ((2**21 - 1) / span)).astype(np.uint64)
-    code = _spread(cells[:, 0]) | (_spread(cells[:, 1]) << np.uint64(1))
-    code |= _spread(cells[:, 2]) << np.uint64(2)
-    # Non-finite points can never be kept, but stay listed so nothing depends on that.
-    order = np.concatenate([kept[np.argsort(code[: len(kept)])], np.flatnonzero(~finite)])
-    ordered = xyz[order]
-    bounds = np.append(np.arange(0, len(kept), _CHUNK), len(kept))
-    if len(kept) == 0:
-        return _Chunks(order, ordered, bounds, np.zeros((0, 3)), np.zeros((0, 3)))
-    lo_c = np.minimum.reduceat(ordered[: len(kept)], bounds[:-1], axis=0)
-    hi_c = np.maximum.reduceat(ordered[: len(kept)], bounds[:-1], axis=0)
-    return _Chunks(order, ordered, bounds, (lo_c + hi_c) / 2, (hi_c - lo_c) / 2)
+    """_build_chunks without the floating-point error state; chunk by chunk into spilled
+    arrays, so the index of a large map lives in the page cache, not on the heap."""
+    n = len(xyz)
+    lo, hi, kept = np.full(3, np.inf), np.full(3, -np.inf), 0
+    for part in chunks(n):
+        points = xyz[part][np.isfinite(xyz[part]).all(axis=1)]
+        if len(points):
+            lo, hi = np.minimum(lo, points.min(axis=0)), np.maximum(hi, points.max(axis=0))
+        kept += len(points)
+    if not kept:
+        lo = hi = np.zeros(3)
+    span = np.maximum(hi - lo, 1e-300)
+    code = spilled(n, np.uint64)
+    for part in chunks(n):
+        points = xyz[part]
+        finite = np.isfinite(points).all(axis=1)
+        cells = ((np.where(finite[:, None], points, lo) - lo) * ((2**21 - 1) / span)).astype(
+            np.uint64
+        )
+        c = _spread(cells[:, 0]) | (_spread(cells[:, 1]) << np.uint64(1))
+        c |= _spread(cells[:, 2]) << np.uint64(2)
+        # Non-finite points can never be kept, but stay listed (last) so nothing depends on it.
+        code[part] = np.where(finite, c, np.uint64(1) << np.uint64(63))
+        release(xyz[part])
+    order = spilled(n, np.int64)
+    order[:] = np.argsort(code, kind="stable")
+    release(code)
+    del code
+    ordered = spilled((n, 3), np.float64)
+    for part in chunks(n):
+        ordered[part] = xyz[order[part]]
+        release(ordered[part])
+    release(xyz)
+    bounds = np.append(np.arange(0, kept, _CHUNK), kept)
+    if kept == 0:
+        return _Chunks(frozen(order), frozen(ordered), bounds, np.zeros((0, 3)), np.zeros((0, 3)))
+    lo_c, hi_c = np.empty((len(bounds) - 1, 3)), np.empty((len(bounds) - 1, 3))
+    per = max(1, CHUNK // _CHUNK)  # culling chunks per pass
+    for first in range(0, len(bounds) - 1, per):
+        last = min(first + per, len(bounds) - 1)
+        rows = ordered[bounds[first] : bounds[last]]
+        starts = bounds[first:last] - bounds[first]
+        lo_c[first:last] = np.minimum.reduceat(rows, starts, axis=0)
+        hi_c[first:last] = np.maximum.reduceat(rows, starts, axis=0)
+        release(rows)
+    return _Chunks(frozen(order), frozen(ordered), bounds, (lo_c + hi_c) / 2, (hi_c - lo_c) / 2)
 
 
 def _chunks_of(xyz: np.ndarray) -> _Chunks | None:
