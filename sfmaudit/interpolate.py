@@ -26,10 +26,11 @@ def interpolate_colours(fm: FeatureMap, keep: np.ndarray | None = None) -> np.nd
     sites = np.column_stack([xs, ys]).astype(np.float64) + 0.5
     colours = fm.rgb[ys, xs].astype(np.float32) / 255
     grid = np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), axis=-1).reshape(-1, 2)
-    nearest = NearestNDInterpolator(sites, colours)(grid)
     try:
-        linear = LinearNDInterpolator(sites, colours)(grid)
+        out = LinearNDInterpolator(sites, colours)(grid)
+        outside = np.isnan(out).any(axis=1)  # beyond the points' convex hull
     except (QhullError, ValueError):  # collinear or too few points: no triangulation exists
-        linear = nearest
-    out = np.where(np.isnan(linear), nearest, linear)
+        out, outside = np.empty((len(grid), 3)), np.ones(len(grid), bool)
+    if outside.any():  # only there is the nearest colour needed
+        out[outside] = NearestNDInterpolator(sites, colours)(grid[outside])
     return np.clip(out, 0, 1).reshape(h, w, 3).astype(np.float32)
