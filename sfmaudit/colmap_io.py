@@ -128,28 +128,26 @@ def _open(path: Path):
 
 def _walk_points(
     data: bytes, base: int, size: int, path: Path, i: int, n: int
-) -> tuple[list[int], list[int], int]:
-    """Starts and track lengths of the whole point records in `data` (file offset `base`),
-    from point `i`; checks each against the file's `size`. Returns them and the bytes used."""
-    starts, lengths, off = [], [], 0
-    have, room, head = len(data), size - base, _POINT_HEAD
-    unpack = _U64.unpack_from
-    while i < n:
-        if off + head > room:
-            raise InputError(path, f"truncated in point {i + 1} of {n}")
-        if off + head > have:
-            break
+) -> tuple[list[int], int]:
+    """Track lengths of the whole point records in `data` (at file offset `base`) from point
+    `i`, and the bytes they fill; the record left over is checked against the file's `size`."""
+    lengths: list[int] = []
+    off, have, head = 0, len(data), _POINT_HEAD
+    unpack, append = _U64.unpack_from, lengths.append
+    while i < n and off + head <= have:  # the hot loop: records are variable, it is sequential
         length = unpack(data, off + 43)[0]
-        if length > (room - off - head) // 8:
-            raise InputError(path, f"truncated in the track of point {i + 1} of {n}")
         end = off + head + 8 * length
         if end > have:
             break
-        starts.append(off)
-        lengths.append(length)
+        append(length)
         off = end
         i += 1
-    return starts, lengths, off
+    if i < n:  # `data` holds no further whole record: is the file too short for it?
+        if base + off + head > size:
+            raise InputError(path, f"truncated in point {i + 1} of {n}")
+        if off + head <= have and unpack(data, off + 43)[0] > (size - base - off - head) // 8:
+            raise InputError(path, f"truncated in the track of point {i + 1} of {n}")
+    return lengths, off
 
 
 def _parse_points(data: bytes, used: int, lengths: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -179,8 +177,8 @@ def read_points3D_bin(path: Path) -> PointArrays:
         image_ids, point2D_idxs = spilled(e_max, np.int64), spilled(e_max, np.int64)
         i, e, base, data = 0, 0, 8, b""
         while i < n:
-            starts, lengths, used = _walk_points(data, base, size, path, i, n)
-            if not starts:  # the next record is longer than what is buffered: read on
+            lengths, used = _walk_points(data, base, size, path, i, n)
+            if not lengths:  # the next record is longer than what is buffered: read on
                 need = _POINT_HEAD + 8 * _next_length(data)
                 data += f.read(max(_CHUNK_BYTES, need - len(data)))
                 continue

@@ -146,16 +146,23 @@ def iter_descriptors(path: Path, image_ids: Iterable[int]) -> Iterator[tuple[int
     image's descriptors at a time, not the database's.
     """
     with connect_readonly(path) as conn:
-        query, has_type = _descriptor_query(conn, path, "rows, cols, data")
-        query += " WHERE image_id = ?"
-        for image_id in image_ids:
-            row = conn.execute(query, (int(image_id),)).fetchone()
-            if row is None or (has_type and row[3] != SIFT_TYPE):
-                continue
-            yield (
-                int(image_id),
-                _blob_to_descriptors(path, int(image_id), int(row[0]), int(row[1]), row[2]),
-            )
+        yield from _iter_descriptors(conn, path, image_ids)
+
+
+def _iter_descriptors(
+    conn: sqlite3.Connection, path: Path, image_ids: Iterable[int]
+) -> Iterator[tuple[int, np.ndarray]]:
+    """iter_descriptors on an open connection."""
+    query, has_type = _descriptor_query(conn, path, "rows, cols, data")
+    query += " WHERE image_id = ?"
+    for image_id in image_ids:
+        row = conn.execute(query, (int(image_id),)).fetchone()
+        if row is None or (has_type and row[3] != SIFT_TYPE):
+            continue
+        yield (
+            int(image_id),
+            _blob_to_descriptors(path, int(image_id), int(row[0]), int(row[1]), row[2]),
+        )
 
 
 def count_rows(path: Path, table: str) -> int:
@@ -286,24 +293,39 @@ def keypoint_counts(path: Path) -> dict[int, int]:
 
 def read_keypoints(path: Path, image_ids: set[int]) -> dict[int, np.ndarray]:
     """image_id -> float32 (rows, cols) keypoints: x, y and (cols 4) scale, angle or (6) affine."""
-    out: dict[int, np.ndarray] = {}
     with connect_readonly(path) as conn:
-        _require(path, _tables(conn), "keypoints", {"image_id", "rows", "cols", "data"})
-        for ids in _batches(sorted(image_ids)):
-            marks = ",".join("?" * len(ids))
-            sql = f"SELECT image_id, rows, cols, data FROM keypoints WHERE image_id IN ({marks})"
-            for image_id, rows, cols, blob in conn.execute(sql, ids):
-                if not rows or blob is None:
-                    out[int(image_id)] = np.zeros((0, cols or 2), np.float32)
-                    continue
-                if cols not in (2, 4, 6) or len(blob) != rows * cols * 4:
-                    raise InputError(
-                        path,
-                        f"keypoints of image_id {image_id} are not float32 COLMAP keypoints: "
-                        f"{rows}x{cols} in {len(blob)} bytes",
-                    )
-                out[int(image_id)] = np.frombuffer(blob, np.float32).reshape(rows, cols)
+        return _read_keypoints(conn, path, image_ids)
+
+
+def _read_keypoints(
+    conn: sqlite3.Connection, path: Path, image_ids: set[int]
+) -> dict[int, np.ndarray]:
+    """read_keypoints on an open connection."""
+    out: dict[int, np.ndarray] = {}
+    _require(path, _tables(conn), "keypoints", {"image_id", "rows", "cols", "data"})
+    for ids in _batches(sorted(image_ids)):
+        marks = ",".join("?" * len(ids))
+        sql = f"SELECT image_id, rows, cols, data FROM keypoints WHERE image_id IN ({marks})"
+        for image_id, rows, cols, blob in conn.execute(sql, ids):
+            if not rows or blob is None:
+                out[int(image_id)] = np.zeros((0, cols or 2), np.float32)
+                continue
+            if cols not in (2, 4, 6) or len(blob) != rows * cols * 4:
+                raise InputError(
+                    path,
+                    f"keypoints of image_id {image_id} are not float32 COLMAP keypoints: "
+                    f"{rows}x{cols} in {len(blob)} bytes",
+                )
+            out[int(image_id)] = np.frombuffer(blob, np.float32).reshape(rows, cols)
     return out
+
+
+def read_image_features(path: Path, image_id: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """One image's keypoints and SIFT descriptors (None where absent), on one connection."""
+    with connect_readonly(path) as conn:
+        kp = _read_keypoints(conn, path, {image_id}).get(image_id)
+        desc = dict(_iter_descriptors(conn, path, [image_id])).get(image_id)
+    return kp, desc
 
 
 def keypoint_columns(path: Path) -> int:

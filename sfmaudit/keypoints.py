@@ -177,8 +177,7 @@ class DatabaseKeypoints:
         db_id = self.db_ids.get(image_id)
         if db_id is None:
             return None
-        kp = db.read_keypoints(self.database, {db_id}).get(db_id)
-        desc = dict(db.iter_descriptors(self.database, [db_id])).get(db_id)
+        kp, desc = db.read_image_features(self.database, db_id)
         if kp is None or desc is None or kp.shape[1] < 4 or not len(kp):
             return None
         if len(kp) != len(desc):

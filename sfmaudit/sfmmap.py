@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -23,6 +25,7 @@ if TYPE_CHECKING:
 
 MAX_NAME_BYTES = 255  # longer names are no file name on common file systems
 MAX_SIDE = 1 << 20  # pixels: a wider or taller camera is corrupt, not a panorama
+WINDOW = 1 << 16  # descriptor rows read onto the heap at a time (8 MiB)
 
 
 @dataclass(frozen=True)
@@ -90,11 +93,18 @@ class SfmMap:
         """Point attributes present, in channel order: z always, D (SIFT), C (colour)."""
         return ("z",) + ("D",) * (self.descriptors is not None) + ("C",) * (self.rgb is not None)
 
+    @cached_property
+    def _photo_root(self) -> Path | None:
+        """The photo folder, resolved once (a map's images ask for it one by one)."""
+        if self.source is None or self.source.images_dir is None:
+            return None
+        return Path(self.source.images_dir).resolve()
+
     def photo_path(self, image: MapImage) -> Path | None:
         """The source photo of `image`, if the map came with one and the image is usable."""
-        if image.problem is not None or self.source is None or self.source.images_dir is None:
+        root = self._photo_root
+        if image.problem is not None or root is None:
             return None
-        root = Path(self.source.images_dir).resolve()
         path = (root / image.name).resolve()
         # Image names come from the (untrusted) model: never follow one out of the photo folder.
         return path if root in path.parents and path.is_file() else None
@@ -231,12 +241,10 @@ def _descriptors(
         return None, f"database {path.name} holds no SIFT descriptors"
     chosen = _avoid(points, choose_track_elements(points.track_offsets, seed), missing)
     image_of, kp_of = _chosen_keypoints(points, chosen)
-    tops = _image_tops(image_of, kp_of)
+    tops = _image_tops(path, image_of, kp_of, np.asarray(sorted(names), np.int64))
     for image_id in missing:  # seen by no other image: no descriptor to give (zeros)
         tops.pop(image_id, None)
     for image_id, (_, top) in tops.items():
-        if image_id not in to_db:
-            raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
         count = counts.get(to_db[image_id])
         if count is None:
             raise InputError(path, f"no descriptors for image '{names[image_id]}'")
@@ -247,17 +255,46 @@ def _descriptors(
                 f"references keypoint {top}",
             )
     grouped, spans = _group_by_image(image_of, {i: n for i, (n, _) in tops.items()})
-    out = spilled((len(chosen), 128), np.uint8)
-    by_db = {to_db[i]: span for i, span in spans.items()}
-    for db_id, table in db.iter_descriptors(path, sorted(by_db)):
-        lo, hi = by_db[db_id]
-        rows = grouped[lo:hi]
-        out[rows] = table[kp_of[rows]]
-    # Written pages stay mapped until here: releasing them image by image would fault every
-    # page in again for each image whose points share it (3x slower on a 1 M-point map).
-    for a in (out, grouped, kp_of):
-        release(a)
-    return frozen(out), None
+    # Each image's chosen descriptors, in `grouped` order, into a scratch file (plain reads and
+    # writes, not a mapping: a mapped read pulls its 64 KiB neighbourhood in with it).
+    with tempfile.TemporaryFile(prefix="sfmaudit-descriptors-") as scratch:
+        fd = scratch.fileno()
+        by_db = {to_db[i]: span for i, span in spans.items()}
+        for db_id, table in db.iter_descriptors(path, sorted(by_db)):
+            lo, hi = by_db[db_id]
+            os.pwrite(fd, np.ascontiguousarray(table[kp_of[grouped[lo:hi]]]).data, lo * 128)
+        release(kp_of)
+        out = _in_point_order(fd, grouped, spans, len(chosen))
+    return out, None
+
+
+def _in_point_order(
+    fd: int, grouped: np.ndarray, spans: dict[int, tuple[int, int]], n: int
+) -> np.ndarray:
+    """The (n, 128) descriptors of the scratch file `fd` (rows in `grouped` order) by point,
+    a window at a time: an image's points in a window are one run of the file (`grouped`
+    keeps point order within an image), so each byte is read once and written once."""
+    out = spilled((n, 128), np.uint8)
+    parts = list(chunks(n, WINDOW))
+    edges = [p.start for p in parts] + [n]
+    runs: list[list[tuple[int, int]]] = [[] for _ in parts]  # per window: runs of the file
+    for lo, hi in spans.values():
+        cut = lo + np.searchsorted(grouped[lo:hi], edges)
+        for w in np.flatnonzero(np.diff(cut)).tolist():
+            runs[w].append((int(cut[w]), int(cut[w + 1])))
+    for part, here in zip(parts, runs, strict=True):
+        rows = np.empty((part.stop - part.start, 128), np.uint8)  # the window's, run by run
+        view, at = memoryview(rows).cast("B"), 0
+        for a, b in here:
+            if os.preadv(fd, [view[at * 128 : (at + b - a) * 128]], a * 128) != (b - a) * 128:
+                raise OSError(f"short read from the descriptor scratch file at row {a}")
+            at += b - a
+        if here:  # within the window's pages: each is faulted in once
+            where = np.concatenate([grouped[a:b] for a, b in here])
+            out[where] = rows[:at]
+        release(out[part])
+        release(grouped)
+    return frozen(out)
 
 
 def _chosen_keypoints(points: PointArrays, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -272,8 +309,8 @@ def _chosen_keypoints(points: PointArrays, chosen: np.ndarray) -> tuple[np.ndarr
             kp_of[part] = np.where(has, points.track_point2D_idxs[e], -1)
         else:
             image_of[part] = kp_of[part] = -1
-        release(image_of[part])
-        release(kp_of[part])
+        for a in (image_of[part], kp_of[part], chosen[part]):
+            release(a)
         release(points.track_image_ids)  # read at random: any page may have been touched
         release(points.track_point2D_idxs)
     return image_of, kp_of
@@ -281,27 +318,34 @@ def _chosen_keypoints(points: PointArrays, chosen: np.ndarray) -> tuple[np.ndarr
 
 def _runs(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stable order of `ids`, and the start and value of each run of equal ids in that order."""
-    order = np.argsort(ids, kind="stable")
+    # Small non-negative ids (dense image indices) sort by radix in 16 bits: 5x faster.
+    small = len(ids) and ids.min() >= 0 and ids.max() < 1 << 15
+    order = np.argsort(ids.astype(np.int16) if small else ids, kind="stable")
     ordered = ids[order]
     starts = np.flatnonzero(np.diff(ordered, prepend=ordered[:1] - 1)) if len(ids) else order
     return order, starts, ordered[starts]
 
 
-def _image_tops(image_of: np.ndarray, kp_of: np.ndarray) -> dict[int, tuple[int, int]]:
-    """image_id -> (points whose chosen element it holds, largest keypoint index), by id."""
-    out: dict[int, tuple[int, int]] = {}
+def _image_tops(
+    path: Path, image_of: np.ndarray, kp_of: np.ndarray, known: np.ndarray
+) -> dict[int, tuple[int, int]]:
+    """image_id -> (points whose chosen element it holds, largest keypoint index), by id;
+    `known`: the model's image ids, sorted."""
+    counts = np.zeros(len(known), np.int64)
+    tops = np.full(len(known), -1, np.int64)
     for part in chunks(len(image_of)):
-        ids, kps = image_of[part], kp_of[part]
+        ids = image_of[part]
         valid = ids >= 0
-        order, starts, values = _runs(ids[valid])
-        if not len(values):
-            continue
-        counts = np.diff(np.append(starts, len(order)))
-        tops = np.maximum.reduceat(kps[valid][order], starts)
-        for i, n, t in zip(values.tolist(), counts.tolist(), tops.tolist(), strict=True):
-            had = out.get(i, (0, -1))
-            out[i] = (had[0] + n, max(had[1], t))
-    return dict(sorted(out.items()))
+        dense = np.minimum(np.searchsorted(known, ids[valid]), max(len(known) - 1, 0))
+        unknown = known[dense] != ids[valid] if len(known) else valid[valid]
+        if unknown.any():
+            image_id = int(ids[valid][unknown][0])
+            raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
+        counts += np.bincount(dense, minlength=len(known))
+        np.maximum.at(tops, dense, kp_of[part][valid])
+        release(ids)
+        release(kp_of[part])
+    return {int(known[k]): (int(counts[k]), int(tops[k])) for k in np.flatnonzero(counts)}
 
 
 def _group_by_image(
@@ -328,6 +372,7 @@ def _group_by_image(
         grouped[cursor[np.repeat(values, sizes_here)] + rank] = part.start + rows[order]
         cursor[values] += sizes_here
         release(grouped)
+        release(chunk)
     spans = {int(i): (int(begin[k]), int(begin[k + 1])) for k, i in enumerate(ids.tolist())}
     return frozen(grouped), spans
 

@@ -53,6 +53,10 @@ def spilled(shape: tuple[int, ...] | int, dtype: np.dtype | type) -> np.ndarray:
         buf = mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
     finally:
         os.close(fd)
+    if hasattr(mmap, "MADV_RANDOM"):
+        # No fault-around: a read of one row would map its 64 KiB neighbourhood, and random
+        # reads over an array would hold most of it.
+        buf.madvise(mmap.MADV_RANDOM)
     return np.frombuffer(buf, dtype).reshape(shape)
 
 

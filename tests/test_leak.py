@@ -73,7 +73,8 @@ def test_fast_ssim_matches_scikit_image():
     want = structural_similarity(
         a.astype(np.float64), b.astype(np.float64), channel_axis=2, data_range=1.0
     )
-    assert score(a, b).ssim == pytest.approx(want, abs=1e-9)
+    # float32 filtering with float64 sums (scores.Target): within 1e-7 of the float64 figure.
+    assert score(a, b).ssim == pytest.approx(want, abs=1e-7)
 
 
 def test_best_leak_takes_each_metric_from_its_best_candidate():
