@@ -397,6 +397,9 @@ def main() -> None:
     ap.add_argument("--scan-cameras", type=int, default=16, help="cameras of the sampled scans")
     ap.add_argument("--full", action="store_true", help="and the full scan of every camera")
     ap.add_argument("--scan-only", action="store_true", help="only the scan part (reuse the rest)")
+    ap.add_argument(
+        "--keep-scan", action="store_true", help="remeasure the maps, keep the saved scan part"
+    )
     args = ap.parse_args()
     sizes = [tuple(int(v) for v in spec.split("x")) for spec in args.maps]
     if args.build_only:
@@ -412,7 +415,13 @@ def main() -> None:
             rows.append(measure(points, cameras, args.runs, args.views, args.size))
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "render"}), flush=True)
     text, doc = table(rows, args.size), {"maps": rows}
-    if args.scan:
+    saved_scan = None
+    if args.keep_scan and RESULTS.with_suffix(".json").is_file():
+        saved_scan = json.loads(RESULTS.with_suffix(".json").read_text()).get("scan")
+    if saved_scan and not args.scan:
+        doc["scan"] = saved_scan
+        text += scan_table(saved_scan, args.size)
+    elif args.scan:
         points, cameras = (int(v) for v in args.scan.split("x"))
         doc["scan"] = scan_costs(points, cameras, args.scan_cameras, args.size, args.full)
         text += scan_table(doc["scan"], args.size)

@@ -336,12 +336,13 @@ class Cascade:
         h, w = fm.depth.shape
         # A VisibNet that reads depth only gives every variant's attack at a view the same
         # answer: the subset attacks reuse it instead of running the U-Net again.
-        key = None
+        key, attrs = None, self.attrs
         if self.visib.entry.meta.get("visibility_from") == "depth":
             key = (fm.depth.shape, hashlib.blake2b(fm.depth.tobytes(), digest_size=16).digest())
             if key in self.visib.memo:
                 return self.visib.memo[key]
-        logit = self.visib(self._padded(fm.channels(self.attrs)[None]))
+            attrs = ("z",)  # it reads channel 0 of any input: lay out no other
+        logit = self.visib(self._padded(fm.channels(attrs)[None]))
         out = sigmoid(logit[0, 0, :h, :w])
         if key is not None:
             self.visib.memo.clear()  # one view at a time: hold the last answer only

@@ -71,7 +71,8 @@ def _yes(flag: bool) -> str:
 def info(map_spec: str, database: Path | None, images: Path | None, seed: int, as_json: bool):
     """Describe MAP: points, images, cameras, attributes present, track lengths."""
     with open_source(map_spec, database, images, progress=not as_json) as source:
-        facts = {**map_facts(load_map(source, seed)), "resolved": source.resolved()}
+        sfm = load_map(source, seed, read_descriptors=False)  # checked, not read: facts only
+        facts = {**map_facts(sfm), "resolved": source.resolved()}
     if as_json:
         click.echo(json.dumps(facts, indent=2))
         return

@@ -64,6 +64,8 @@ class SfmMap:
     mean_reprojection_error: float | None = None  # pixels, over the points as loaded
     # Each image's keypoint shapes and descriptors (the database's), None when not shipped.
     keypoints: DatabaseKeypoints | ArrayKeypoints | None = None
+    # Loaded to describe (`info`): the database's descriptors were checked, not read.
+    descriptors_unread: bool = False
 
     @property
     def num_points(self) -> int:
@@ -91,6 +93,8 @@ class SfmMap:
     @property
     def attributes(self) -> tuple[str, ...]:
         """Point attributes present, in channel order: z always, D (SIFT), C (colour)."""
+        if self.descriptors_unread:  # attacking it would leave out the descriptors it has
+            raise RuntimeError("this map was loaded without its descriptors: describe only")
         return ("z",) + ("D",) * (self.descriptors is not None) + ("C",) * (self.rgb is not None)
 
     @cached_property
@@ -225,8 +229,10 @@ def _descriptors(
     names: dict[int, str],
     seed: int,
     unusable: frozenset[int] = frozenset(),
+    gather: bool = True,
 ) -> tuple[np.ndarray | None, str | None]:
-    """One SIFT descriptor per point from the database, or None with a note saying why.
+    """One SIFT descriptor per point from the database, or None with a note saying why;
+    without `gather`, only checked against the model (an empty (0, 128) array when present).
 
     An image in `unusable` (a bad name, say) that the database lacks costs only its own
     observations: points take their descriptor from another element of their track.
@@ -254,6 +260,8 @@ def _descriptors(
                 f"image '{names[image_id]}' has {count} descriptors, the model "
                 f"references keypoint {top}",
             )
+    if not gather:
+        return np.zeros((0, 128), np.uint8), None
     grouped, spans = _group_by_image(image_of, {i: n for i, (n, _) in tops.items()})
     # Each image's chosen descriptors, in `grouped` order, into a scratch file (plain reads and
     # writes, not a mapping: a mapped read pulls its 64 KiB neighbourhood in with it).
@@ -390,8 +398,12 @@ def _avoid(points: PointArrays, chosen: np.ndarray, images: set[int]) -> np.ndar
     return chosen
 
 
-def load_map(source: MapSource, seed: int = 0) -> SfmMap:
-    """Read the model (each file once) and, read-only, its database into an SfmMap."""
+def load_map(source: MapSource, seed: int = 0, *, read_descriptors: bool = True) -> SfmMap:
+    """Read the model (each file once) and, read-only, its database into an SfmMap.
+
+    `read_descriptors=False` (`info`): the database's descriptors are checked against the
+    model but not read (a third of the load); such a map can be described, not attacked.
+    """
     model = read_model(source.model_dir, source.model_format)
     points = read_points3D(source.model_dir, source.model_format)
     if points.point3D_ids.size == 0:
@@ -407,7 +419,9 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
     else:
         names = {i: im.name for i, im in images.items()}
         unusable = frozenset(i for i, im in images.items() if im.problem)
-        descriptors, note = _descriptors(source.database, points, names, seed, unusable)
+        descriptors, note = _descriptors(
+            source.database, points, names, seed, unusable, gather=read_descriptors
+        )
         notes += [note] if note else []
         if descriptors is not None:
             usable = {i: n for i, n in names.items() if i not in unusable}
@@ -422,13 +436,14 @@ def load_map(source: MapSource, seed: int = 0) -> SfmMap:
         track_offsets=points.track_offsets,
         track_image_ids=points.track_image_ids,
         track_point2D_idxs=points.track_point2D_idxs,
-        descriptors=descriptors,
+        descriptors=descriptors if read_descriptors else None,
         cameras=model.cameras,
         images=images,
         source=source,
         notes=tuple(notes),
         mean_reprojection_error=_mean(points.error),
         keypoints=keypoints,
+        descriptors_unread=descriptors is not None and not read_descriptors,
     )
 
 
@@ -489,7 +504,7 @@ def map_facts(sfm: SfmMap) -> dict:
         "camera_models": dict(models),
         "attributes": {
             "color": sfm.rgb is not None,
-            "descriptors": sfm.descriptors is not None,
+            "descriptors": sfm.descriptors is not None or sfm.descriptors_unread,
             "keypoint_shapes": sfm.keypoints is not None,
             "photos": photos,
         },

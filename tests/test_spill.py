@@ -100,3 +100,14 @@ def test_track_length_facts_come_from_the_histogram():
         assert got["mean"] == pytest.approx(lengths.mean())
         assert (got["min"], got["max"]) == (lengths.min(), lengths.max())
     assert sfmmap._length_stats(np.zeros(1, np.int64))["median"] == 0.0
+
+
+def test_a_map_loaded_to_describe_has_descriptors_but_cannot_be_attacked():
+    with open_source(EXAMPLE) as source:
+        full = sfmmap.load_map(source)
+        described = sfmmap.load_map(source, read_descriptors=False)
+    assert described.descriptors is None and described.descriptors_unread
+    assert sfmmap.map_facts(described)["attributes"] == sfmmap.map_facts(full)["attributes"]
+    assert sfmmap.map_facts(described)["attributes"]["descriptors"]
+    with pytest.raises(RuntimeError, match="describe only"):
+        described.attributes  # noqa: B018
