@@ -216,14 +216,27 @@ def build(points: int, cameras: int, seed: int = 0) -> Path:
 
 def info_run(root: Path) -> dict:
     """Wall time and peak RSS of one `sfmaudit info MAP` in a fresh process."""
-    cli = [sys.executable, "-c", "from sfmaudit.cli import main; main()", "info", str(root)]
+    return cli_run(["info", str(root)])
+
+
+def cli_run(args: list[str], ok: tuple[int, ...] = (0,)) -> dict:
+    """Wall time, peak RSS and peak anonymous memory of one `sfmaudit ARGS`, fresh process."""
+    cli = [sys.executable, "-c", "from sfmaudit.cli import main; main()", *args]
     done = subprocess.run(
         [sys.executable, "-c", WRAPPER, *cli], capture_output=True, text=True, check=True
     )
     result = json.loads(done.stdout)
-    if result["rc"] != 0:
-        raise RuntimeError(f"sfmaudit info {root} failed: {result['err']}")
+    if result["rc"] not in ok:
+        raise RuntimeError(f"sfmaudit {' '.join(args)} failed: {result['err']}")
     return result
+
+
+def first_camera_run(root: Path) -> dict:
+    """`cli_run` of a scan of one camera: the start of a scan (load, descriptors, plan, the
+    nets' sessions) and one camera, at the defaults but re-identification."""
+    with tempfile.TemporaryDirectory(prefix="scale-start-") as out:
+        args = ["scan", str(root), "-o", f"{out}/r", "-q", "--max-cameras", "1", "--no-reid"]
+        return cli_run(args, ok=(0, 1))
 
 
 def load_split(root: Path) -> dict:
@@ -248,6 +261,7 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
     """Everything this bench reports for one map."""
     root = build(points, cameras)
     infos = [info_run(root) for _ in range(runs)]
+    starts = [first_camera_run(root) for _ in range(runs)]
     split, sfm = load_split(root)
     timing = render_bench.time_views(sfm, render_bench.spread_views(sfm, views), size, 3)
     obs = int(sfm.track_lengths.sum())
@@ -263,6 +277,9 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
         "info_wall_runs_s": [r["wall_s"] for r in infos],
         "info_peak_mib": float(max(r["peak_mib"] for r in infos)),
         "info_anon_mib": float(max(r["anon_mib"] for r in infos)),
+        "scan1_wall_s": float(np.median([r["wall_s"] for r in starts])),
+        "scan1_peak_mib": float(max(r["peak_mib"] for r in starts)),
+        "scan1_anon_mib": float(max(r["anon_mib"] for r in starts)),
         **split,
         "render": timing,
     }
@@ -361,14 +378,16 @@ def table(rows: list[dict], size: int) -> str:
         "them untriangulated) and small JPEGs. `info`: fresh subprocess, median wall of the "
         "runs, peak RSS and peak anonymous memory (sampled every 5 ms; RSS also counts the "
         "pages of the unlinked files that hold a map's bulk arrays, `sfmaudit/spill.py`, which "
-        "the kernel can drop and re-read). Load split measured in-process. Render: centre crop "
+        "the kernel can drop and re-read). *1-camera scan*: `scan --max-cameras 1 --no-reid` "
+        "the same way: the start of a scan (load with the descriptors, plan, the nets' "
+        "sessions) and one camera at 512². Load split measured in-process. Render: centre crop "
         f"{size}², median of 3 alternating repeats per view, ours vs the sort-all baseline. "
         "Shared, noisy 2-core machine.",
         "",
         "| map | points | cameras | observations | db MiB | info s | info peak RSS MiB | "
-        "info peak anon MiB | model read s | descriptors s | µs/point (info) | render ms | "
-        "baseline ms | ratio |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "info peak anon MiB | 1-camera scan s | its peak RSS MiB | its peak anon MiB | "
+        "model read s | descriptors s | µs/point (info) | render ms | baseline ms | ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         t = r["render"]
@@ -376,6 +395,9 @@ def table(rows: list[dict], size: int) -> str:
             f"| {r['map']} | {r['points']:,} | {r['cameras']:,} | {r['observations']:,} | "
             f"{r['database_mib']:.0f} | {r['info_wall_s']:.2f} | {r['info_peak_mib']:.0f} | "
             f"{r.get('info_anon_mib', float('nan')):.0f} | "
+            f"{r.get('scan1_wall_s', float('nan')):.1f} | "
+            f"{r.get('scan1_peak_mib', float('nan')):.0f} | "
+            f"{r.get('scan1_anon_mib', float('nan')):.0f} | "
             f"{r['model_read_s']:.2f} | {r['descriptors_s']:.2f} | "
             f"{r['info_wall_s'] / r['points'] * 1e6:.2f} | {t['median_ours_s'] * 1e3:.1f} | "
             f"{t['median_baseline_s'] * 1e3:.1f} | {t['median_ratio']:.1f}× |"

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 import numpy as np
 
 MIN_BYTES = 1 << 20  # smaller arrays stay on the heap: a mapping per tiny array costs more
-CHUNK = 1 << 18  # elements per pass of the chunked loops over a map's arrays
+CHUNK = 1 << 16  # elements per pass of the chunked loops over a map's arrays
 
 
 def _fixed_mmap_threshold(limit: int = 1 << 20) -> None:
