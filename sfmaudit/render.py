@@ -280,8 +280,8 @@ def _chunk_runs(xyz: np.ndarray) -> _Chunks:
     ordered = spilled((n, 3), np.float64)
     for part in chunks(n):
         ordered[part] = xyz[order[part]]
-        release(ordered[part])
-    release(xyz)
+        for a in (ordered[part], order[part], xyz):  # xyz: read at random
+            release(a)
     bounds = np.append(np.arange(0, kept, _CHUNK), kept)
     if kept == 0:
         return _Chunks(frozen(order), frozen(ordered), bounds, np.zeros((0, 3)), np.zeros((0, 3)))
@@ -468,13 +468,27 @@ def render(
     depth[pixel] = z
     point_index = np.full(crop.out_h * crop.out_w, -1, np.int64)
     point_index[pixel] = index
-    return FeatureMap(
+    out = FeatureMap(
         depth=depth.reshape(shape),
         point_index=point_index.reshape(shape),
         sift=_scatter(sfm.descriptors, index, pixel, shape),
         rgb=_scatter(sfm.rgb, index, pixel, shape),
         crop=crop,
     )
+    _drop_pages(sfm)
+    return out
+
+
+def _drop_pages(sfm: SfmMap) -> None:
+    """Release the pages a view read of a spilled map: each row read at random maps its
+    64 KiB neighbourhood, so a few views would otherwise hold most of the map again."""
+    chunks = _CHUNKS.get(id(sfm.xyz))
+    arrays = [sfm.xyz, sfm.descriptors, sfm.rgb]
+    if chunks is not None and chunks[0]() is sfm.xyz:
+        arrays += [chunks[1].xyz, chunks[1].order]
+    for a in arrays:
+        if a is not None:
+            release(a)
 
 
 def _scatter(
