@@ -94,22 +94,35 @@ def run_ms(sess: ort.InferenceSession, feed: dict) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
-def peak_conv(h: int, w: int, folder: Path) -> tuple[ort.InferenceSession, dict, float]:
-    """A plain 64 -> 64 3x3 conv at h x w: session, feed, MACs."""
+def plain_conv(cin: int, cout: int, h: int, w: int, folder: Path) -> tuple:
+    """A plain cin -> cout 3x3 conv at h x w: session, feed, MACs."""
     rng = np.random.default_rng(0)
-    weight = numpy_helper.from_array(rng.normal(size=(64, 64, 3, 3)).astype(np.float32), "w")
+    weight = numpy_helper.from_array(rng.normal(size=(cout, cin, 3, 3)).astype(np.float32), "w")
     node = helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])
     graph = helper.make_graph(
         [node],
         "conv",
-        [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 64, h, w])],
-        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 64, h, w])],
+        [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, cin, h, w])],
+        [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, cout, h, w])],
         [weight],
     )
-    path = folder / f"conv_{h}x{w}.onnx"
+    path = folder / f"conv_{cin}_{cout}_{h}x{w}.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
-    feed = {"x": rng.normal(size=(1, 64, h, w)).astype(np.float32)}
-    return session(path), feed, 64 * 64 * 9 * h * w
+    feed = {"x": rng.normal(size=(1, cin, h, w)).astype(np.float32)}
+    return session(path), feed, cin * cout * 9 * h * w
+
+
+PLAIN = ((64, 64, 1), (128, 128, 2), (256, 128, 4))  # cin, cout, downscale: the nets' shapes
+
+
+def conv_peak(h: int, w: int, folder: Path, repeats: int) -> float:
+    """This CPU's conv throughput (GMAC/s): the fastest run of the best of PLAIN's convs."""
+    convs = [plain_conv(cin, cout, h // d, w // d, folder) for cin, cout, d in PLAIN]
+    best = 0.0
+    for _ in range(repeats + 1):  # the first round warms up
+        for sess, feed, macs in convs:
+            best = max(best, macs / run_ms(sess, feed) / 1e6)
+    return best
 
 
 def full_graphs(checkpoints: Path, folder: Path) -> dict[tuple[str, str], Path]:
@@ -142,8 +155,7 @@ def measure(args: argparse.Namespace) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="bench-inference-") as tmp:
         full = full_graphs(args.checkpoints, Path(tmp))
         for h, w in SIZES:
-            conv_sess, conv_feed, conv_mac = peak_conv(h, w, Path(tmp))
-            run_ms(conv_sess, conv_feed)
+            peak = conv_peak(h, w, Path(tmp), args.repeats)
             for (net, variant), full_path in full.items():
                 entry = manifest.find(net, variant)
                 lean, ref = session(entry.path), session(full_path)
@@ -151,15 +163,12 @@ def measure(args: argparse.Namespace) -> list[dict]:
                 got, want = lean.run(None, feed)[0], ref.run(None, feed)[0]
                 if net == "visib":
                     got, want = 1 / (1 + np.exp(-got)), 1 / (1 + np.exp(-want))
-                times = {"lean": [], "full": [], "conv": []}
+                times = {"lean": [], "full": []}
                 for _ in range(args.repeats):
                     times["lean"].append(run_ms(lean, feed))
                     times["full"].append(run_ms(ref, feed))
-                    times["conv"].append(run_ms(conv_sess, conv_feed))
                 med = {k: float(np.median(v)) for k, v in times.items()}
-                med["conv"] = min(times["conv"])  # the machine's best, not its typical
                 macs = conv_macs(entry.path, feed)
-                peak = conv_mac / med["conv"] / 1e6  # GMAC/s
                 rows.append(
                     {
                         "net": net,
@@ -187,9 +196,10 @@ def markdown(rows: list[dict], repeats: int) -> str:
         "",
         "`python bench/inference.py`: one onnxruntime thread, median of "
         f"{repeats} alternating runs, feature-map-like inputs (`export.example_input`). "
-        "192x256 is what the nets see in `scan --size 512` of a 4:3 frame. *conv peak* is a "
-        "plain 64→64 3×3 conv at the same size, its fastest run of the same repeats; *of peak* "
-        "is the graph's Conv MACs per second over it. Shared, noisy 2-core machine: read the "
+        "192x256 is what the nets see in `scan --size 512` of a 4:3 frame. *conv peak* is "
+        "this CPU's conv throughput: the fastest run of plain 3×3 convs of the nets' shapes "
+        "(64→64 at the size, 128→128 at half, 256→128 at a quarter); *of peak* is the graph's "
+        "Conv MACs per second over it. Shared, noisy 2-core machine: read the "
         "ratios.",
         "",
         "| net | variant | size | full ms | lean ms | speed-up | max diff | conv GMAC full → lean "
