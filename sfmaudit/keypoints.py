@@ -100,12 +100,13 @@ def paste_patches(
     local = np.arange(len(k)) - np.repeat(np.cumsum(area) - area, area)
     px = x0[k] + local % bw[k]
     py = y0[k] + local // bw[k]
-    d = np.stack([px + 0.5 - pos[k, 0], py + 0.5 - pos[k, 1]], 1)
-    q = np.einsum("nij,nj->ni", inv[k], d)  # canonical coordinates, in keypoint scales
+    # float32 from here: pixel offsets of a few hundred px and patch coordinates need no more.
+    d = np.stack([px + 0.5 - pos[k, 0], py + 0.5 - pos[k, 1]], 1).astype(np.float32)
+    q = np.einsum("nij,nj->ni", inv.astype(np.float32)[k], d)  # in keypoint scales
     inside = (np.abs(q) < support / 2).all(1)
     k, px, py, q = k[inside], px[inside], py[inside], q[inside]
     sigma = falloff * support
-    wgt = np.exp(-(q**2).sum(1) / (2 * sigma**2))
+    wgt = np.exp(-(q * q).sum(1) / np.float32(2 * sigma**2))
     if gain is not None:
         wgt *= gain[k]
     p = patches.shape[1]

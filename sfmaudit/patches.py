@@ -13,7 +13,6 @@ with SIFT's Gaussian window; where none reaches, the base stays.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,13 +80,27 @@ class PatchDecoder:
         return np.concatenate(out).astype(np.float32)
 
 
-def paste_onto(base: np.ndarray, crop: Crop, keypoints: CameraKeypoints, patches: np.ndarray):
-    """`base` (H, W, 3) in [0, 1] with the decoded patches pasted through their frames."""
-    h, w = base.shape[:2]
+Pasted = tuple[np.ndarray, np.ndarray]  # weighted sum (H, W, 3) and weights (H, W) of patches
+
+
+def paste(
+    shape: tuple[int, int], crop: Crop, keypoints: CameraKeypoints, patches: np.ndarray
+) -> Pasted:
+    """The decoded patches pasted through their frames into the window of `crop`."""
     pos, frames = to_window(keypoints.xy, keypoints.frames, crop)
-    acc, weight = paste_pyramid((h, w), pos, frames, patches)
+    return paste_pyramid(shape, pos, frames, patches)
+
+
+def blend(base: np.ndarray, pasted: Pasted) -> np.ndarray:
+    """`base` (H, W, 3) in [0, 1] under the pasted patches, weighted PRIOR to one patch centre."""
+    acc, weight = pasted
     out = (acc + PRIOR * base) / (weight + PRIOR)[..., None]
     return np.clip(out, 0, 1).astype(np.float32)
+
+
+def paste_onto(base: np.ndarray, crop: Crop, keypoints: CameraKeypoints, patches: np.ndarray):
+    """`base` (H, W, 3) in [0, 1] with the decoded patches pasted through their frames."""
+    return blend(base, paste(base.shape[:2], crop, keypoints, patches))
 
 
 @dataclass
@@ -112,19 +125,10 @@ class PatchAttack:
         """What decides its output at a view, given the keypoints."""
         return ("patches", self.attrs, self.base)
 
-    def reconstruct(
-        self,
-        base: np.ndarray,
-        crop: Crop,
-        keypoints: CameraKeypoints,
-        decoded: np.ndarray,
-        timings: dict[str, float],
-    ) -> np.ndarray:
-        """The release-setting reconstruction at the report's window (`decoded`: the patches)."""
-        start = time.perf_counter()
-        image = paste_onto(base, crop, keypoints, decoded)
-        timings["paste_s"] = timings.get("paste_s", 0.0) + time.perf_counter() - start
-        return image
+    def reconstruct(self, base: np.ndarray, pasted: Pasted) -> np.ndarray:
+        """The release-setting reconstruction: `base` under the camera's pasted patches (the
+        same for every patch attack at a view: `paste` them once)."""
+        return blend(base, pasted)
 
     def describe(self) -> dict:
         """JSON-ready facts about the attack."""

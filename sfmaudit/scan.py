@@ -26,7 +26,7 @@ from .leak import (
     reference_candidates,
     reference_of,
 )
-from .patches import PatchAttack
+from .patches import PatchAttack, paste
 from .plan import ScanPlan
 from .reidentify import identify
 from .render import Crop, FeatureMap, render
@@ -249,7 +249,7 @@ def _release_candidates(
     timings: dict[str, float],
 ) -> list[Candidate]:
     """The release-setting attacks at a registered camera (none if it ships no keypoints)."""
-    keypoints = decoded = None
+    keypoints = pasted = None
     if any((points_key, p.key) not in memo for p in patches):  # else a variant did it already
         keypoints = sfm.keypoints.read(sfm, view.image_id)
         if keypoints is None or not len(keypoints):
@@ -258,12 +258,14 @@ def _release_candidates(
     for patch in patches:
         key = (points_key, patch.key)
         if key not in memo:
-            if decoded is None:  # every patch attack pastes the same decoded patches
+            if pasted is None:  # every patch attack pastes the same decoded patches
                 start = time.perf_counter()
                 decoded = patch.decoder(keypoints.descriptors)
                 timings["decode_s"] = time.perf_counter() - start
-            base = _patch_base(patch, images, fm, report)
-            image = patch.reconstruct(base, report, keypoints, decoded, timings)
+                start = time.perf_counter()
+                pasted = paste((report.out_h, report.out_w), report, keypoints, decoded)
+                timings["paste_s"] = time.perf_counter() - start
+            image = patch.reconstruct(_patch_base(patch, images, fm, report), pasted)
             memo[key] = (image, score(image, target))
         images[patch.name] = memo[key][0]
         out.append(Candidate(patch.name, "attack", memo[key][1]))
