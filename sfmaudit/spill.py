@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import mmap
 import os
 import tempfile
@@ -50,6 +51,7 @@ def spilled(shape: tuple[int, ...] | int, dtype: np.dtype | type) -> np.ndarray:
     try:
         os.unlink(path)
         os.ftruncate(fd, nbytes)
+        _reserve(fd, nbytes, os.path.dirname(path))
         buf = mmap.mmap(fd, nbytes, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
     finally:
         os.close(fd)
@@ -58,6 +60,24 @@ def spilled(shape: tuple[int, ...] | int, dtype: np.dtype | type) -> np.ndarray:
         # reads over an array would hold most of it.
         buf.madvise(mmap.MADV_RANDOM)
     return np.frombuffer(buf, dtype).reshape(shape)
+
+
+def _reserve(fd: int, nbytes: int, folder: str) -> None:
+    """Allocate the file's blocks now: a write through the mapping into a full disk would
+    kill the process (SIGBUS); this raises an OSError, which the CLI reports in one line."""
+    if not hasattr(os, "posix_fallocate"):
+        return
+    try:
+        os.posix_fallocate(fd, 0, nbytes)
+    except OSError as e:
+        if e.errno in (errno.EINVAL, errno.EOPNOTSUPP):  # the file system cannot: go on
+            return
+        raise OSError(
+            e.errno,
+            f"no room for {nbytes >> 20} MiB of the map's arrays ({e.strerror}); "
+            "point TMPDIR at a disk with room",
+            folder,
+        ) from None
 
 
 def _mapping(a: np.ndarray) -> mmap.mmap | None:

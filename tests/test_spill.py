@@ -111,3 +111,13 @@ def test_a_map_loaded_to_describe_has_descriptors_but_cannot_be_attacked():
     assert sfmmap.map_facts(described)["attributes"]["descriptors"]
     with pytest.raises(RuntimeError, match="describe only"):
         described.attributes  # noqa: B018
+
+
+def test_a_full_temp_disk_is_an_error_not_a_crash(monkeypatch):
+    def full(fd, offset, length):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(spill.os, "posix_fallocate", full)
+    with pytest.raises(OSError, match="point TMPDIR at a disk with room") as err:
+        spill.spilled((1 << 20, 2), np.float64)
+    assert err.value.filename  # the CLI names the folder
