@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 import pycolmap
@@ -17,7 +16,7 @@ from . import database as db
 from .colmap_io import ColmapModel, PointArrays, check_tracks, read_model, read_points3D
 from .errors import InputError, shorten
 from .keypoints import ArrayKeypoints, DatabaseKeypoints, database_keypoints
-from .spill import chunks, frozen, release, spilled
+from .spill import chunks, frozen, read_into, release, spilled, write_at
 
 if TYPE_CHECKING:
     from .source import MapSource
@@ -266,20 +265,19 @@ def _descriptors(
     # Each image's chosen descriptors, in `grouped` order, into a scratch file (plain reads and
     # writes, not a mapping: a mapped read pulls its 64 KiB neighbourhood in with it).
     with tempfile.TemporaryFile(prefix="sfmaudit-descriptors-") as scratch:
-        fd = scratch.fileno()
         by_db = {to_db[i]: span for i, span in spans.items()}
         for db_id, table in db.iter_descriptors(path, sorted(by_db)):
             lo, hi = by_db[db_id]
-            os.pwrite(fd, np.ascontiguousarray(table[kp_of[grouped[lo:hi]]]).data, lo * 128)
+            write_at(scratch, np.ascontiguousarray(table[kp_of[grouped[lo:hi]]]).data, lo * 128)
         release(kp_of)
-        out = _in_point_order(fd, grouped, spans, len(chosen))
+        out = _in_point_order(scratch, grouped, spans, len(chosen))
     return out, None
 
 
 def _in_point_order(
-    fd: int, grouped: np.ndarray, spans: dict[int, tuple[int, int]], n: int
+    scratch: BinaryIO, grouped: np.ndarray, spans: dict[int, tuple[int, int]], n: int
 ) -> np.ndarray:
-    """The (n, 128) descriptors of the scratch file `fd` (rows in `grouped` order) by point,
+    """The (n, 128) descriptors of the file `scratch` (rows in `grouped` order) by point,
     a window at a time: an image's points in a window are one run of the file (`grouped`
     keeps point order within an image), so each byte is read once and written once."""
     out = spilled((n, 128), np.uint8)
@@ -294,8 +292,7 @@ def _in_point_order(
         rows = np.empty((part.stop - part.start, 128), np.uint8)  # the window's, run by run
         view, at = memoryview(rows).cast("B"), 0
         for a, b in here:
-            if os.preadv(fd, [view[at * 128 : (at + b - a) * 128]], a * 128) != (b - a) * 128:
-                raise OSError(f"short read from the descriptor scratch file at row {a}")
+            read_into(scratch, view[at * 128 : (at + b - a) * 128], a * 128)
             at += b - a
         if here:  # within the window's pages: each is faulted in once
             where = np.concatenate([grouped[a:b] for a, b in here])

@@ -17,6 +17,7 @@ import mmap
 import os
 import tempfile
 from collections.abc import Iterator
+from typing import BinaryIO
 
 import numpy as np
 
@@ -41,11 +42,12 @@ def chunks(n: int, size: int = CHUNK) -> Iterator[slice]:
 
 
 def spilled(shape: tuple[int, ...] | int, dtype: np.dtype | type) -> np.ndarray:
-    """A zeroed, writable array of `shape` in an unlinked temp file ($TMPDIR), or on the heap."""
+    """A zeroed, writable array of `shape` in an unlinked temp file ($TMPDIR), or on the heap
+    (small arrays; systems without shared file mappings that outlive their file's name)."""
     shape = (shape,) if isinstance(shape, int) else tuple(shape)
     dtype = np.dtype(dtype)
     nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if nbytes < MIN_BYTES:
+    if nbytes < MIN_BYTES or not hasattr(mmap, "MAP_SHARED"):  # Windows: no unlinked mapping
         return np.zeros(shape, dtype)
     fd, path = tempfile.mkstemp(prefix="sfmaudit-spill-")
     try:
@@ -106,3 +108,23 @@ def frozen(a: np.ndarray) -> np.ndarray:
     """`a`, read-only from here on (a map is frozen once read)."""
     a.flags.writeable = False
     return a
+
+
+def write_at(f: BinaryIO, data: memoryview | bytes, offset: int) -> None:
+    """Write `data` at `offset` of the open file `f` (pwrite where the system has it)."""
+    if hasattr(os, "pwrite"):
+        os.pwrite(f.fileno(), data, offset)
+    else:
+        f.seek(offset)
+        f.write(data)
+
+
+def read_into(f: BinaryIO, view: memoryview, offset: int) -> None:
+    """Fill `view` from `offset` of the open file `f`; OSError if the file ends first."""
+    if hasattr(os, "preadv"):
+        got = os.preadv(f.fileno(), [view], offset)
+    else:
+        f.seek(offset)
+        got = f.readinto(view)
+    if got != len(view):
+        raise OSError(f"short read from a scratch file at byte {offset}")

@@ -121,3 +121,15 @@ def test_a_full_temp_disk_is_an_error_not_a_crash(monkeypatch):
     with pytest.raises(OSError, match="point TMPDIR at a disk with room") as err:
         spill.spilled((1 << 20, 2), np.float64)
     assert err.value.filename  # the CLI names the folder
+
+
+def test_scratch_reads_and_writes_work_without_positional_io(tmp_path, monkeypatch):
+    monkeypatch.delattr(spill.os, "pwrite", raising=False)
+    monkeypatch.delattr(spill.os, "preadv", raising=False)
+    with open(tmp_path / "f", "w+b") as f:
+        spill.write_at(f, b"abcdef", 4)
+        view = memoryview(bytearray(3))
+        spill.read_into(f, view, 5)
+        assert bytes(view) == b"bcd"
+        with pytest.raises(OSError, match="short read"):
+            spill.read_into(f, memoryview(bytearray(8)), 6)
