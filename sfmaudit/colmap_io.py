@@ -92,12 +92,18 @@ class ColmapModel:
         return self.model_dir / f"{name}.{self.fmt}"
 
 
-def _read(path: Path) -> bytes:
-    """The bytes of `path`, an OSError as an InputError."""
+def _open(path: Path) -> BinaryIO:
+    """`path` opened for binary reading, an OSError as an InputError."""
     try:
-        return path.read_bytes()
+        return open(path, "rb")
     except OSError as e:
         raise InputError(path, f"cannot read ({e.strerror or e})") from None
+
+
+def _read(path: Path) -> bytes:
+    """The bytes of `path`, an OSError as an InputError."""
+    with _open(path) as f:
+        return f.read()
 
 
 def _count(data: bytes, path: Path, what: str, min_record: int, size: int | None = None) -> int:
@@ -116,14 +122,6 @@ def _end(path: Path, off: int, size: int, what: str) -> None:
     """Refuse bytes left after the last record."""
     if off != size:
         raise InputError(path, f"{size - off} trailing bytes after the last {what}")
-
-
-def _open(path: Path):
-    """`path` opened for binary reading, an OSError as an InputError."""
-    try:
-        return open(path, "rb")
-    except OSError as e:
-        raise InputError(path, f"cannot read ({e.strerror or e})") from None
 
 
 def _walk_points(
@@ -215,11 +213,6 @@ def read_points3D_bin(path: Path) -> PointArrays:
 def _next_length(data: bytes) -> int:
     """Track length of the record at the start of `data` (0 if its head is not all there)."""
     return _U64.unpack_from(data, 43)[0] if len(data) >= _POINT_HEAD else 0
-
-
-def _gather(buf: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
-    """Rows of `width` bytes starting at `starts`, as a contiguous (len, width) uint8 array."""
-    return buf[starts[:, None] + np.arange(width)]
 
 
 def read_points3D_txt(path: Path) -> PointArrays:

@@ -482,10 +482,10 @@ def render(
 def _drop_pages(sfm: SfmMap) -> None:
     """Release the pages a view read of a spilled map: each row read at random maps its
     64 KiB neighbourhood, so a few views would otherwise hold most of the map again."""
-    chunks = _CHUNKS.get(id(sfm.xyz))
+    index = _chunks_of(sfm.xyz)  # built by this view's projection already: a lookup
     arrays = [sfm.xyz, sfm.descriptors, sfm.rgb]
-    if chunks is not None and chunks[0]() is sfm.xyz:
-        arrays += [chunks[1].xyz, chunks[1].order]
+    if index is not None:
+        arrays += [index.xyz, index.order]
     for a in arrays:
         if a is not None:
             release(a)

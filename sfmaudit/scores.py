@@ -68,7 +68,7 @@ class Target:
 
 def _crop_mean(ssim_map: np.ndarray) -> float:
     """Mean of an SSIM map without the window's radius at the border (as scikit-image)."""
-    return float(ssim_map[_PAD:-_PAD, _PAD:-_PAD].mean(dtype=np.float64))
+    return _mean(ssim_map[_PAD:-_PAD, _PAD:-_PAD])
 
 
 def _mean(values: np.ndarray) -> float:
@@ -106,7 +106,7 @@ def score_flat(colour: np.ndarray, target: Target) -> Scores:
     uy = target.mean
     ssim_map = ((2 * c * uy + _C1) * _C2) / ((c * c + uy * uy + _C1) * (target.var + _C2))
     diff = target.image - c
-    return _finish(float(np.abs(diff).mean()), float((diff * diff).mean()), _crop_mean(ssim_map))
+    return _finish(_mean(np.abs(diff)), _mean(diff * diff), _crop_mean(ssim_map))
 
 
 def read_bgr(path: Path) -> np.ndarray:

@@ -331,6 +331,14 @@ def _runs(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return order, starts, ordered[starts]
 
 
+def _dense_index(ids: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position of each of `values` in the sorted `ids`, and whether it is there at all."""
+    if not len(ids):
+        return np.zeros(len(values), np.int64), np.zeros(len(values), bool)
+    dense = np.minimum(np.searchsorted(ids, values), len(ids) - 1)
+    return dense, ids[dense] == values
+
+
 def _image_tops(
     path: Path, image_of: np.ndarray, kp_of: np.ndarray, known: np.ndarray
 ) -> dict[int, tuple[int, int]]:
@@ -341,10 +349,9 @@ def _image_tops(
     for part in chunks(len(image_of)):
         ids = image_of[part]
         valid = ids >= 0
-        dense = np.minimum(np.searchsorted(known, ids[valid]), max(len(known) - 1, 0))
-        unknown = known[dense] != ids[valid] if len(known) else valid[valid]
-        if unknown.any():
-            image_id = int(ids[valid][unknown][0])
+        dense, found = _dense_index(known, ids[valid])
+        if not found.all():
+            image_id = int(ids[valid][~found][0])
             raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
         counts += np.bincount(dense, minlength=len(known))
         np.maximum.at(tops, dense, kp_of[part][valid])
@@ -365,17 +372,14 @@ def _group_by_image(
     grouped = spilled(int(begin[-1]), np.int64)
     for part in chunks(len(image_of)):
         chunk = image_of[part]
-        dense = np.searchsorted(ids, chunk) if len(ids) else np.zeros(len(chunk), np.int64)
-        inside = (chunk >= 0) & (dense < len(ids))
-        inside[inside] = ids[dense[inside]] == chunk[inside]
+        dense, inside = _dense_index(ids, chunk)  # ids are >= 0: an empty track (-1) is out
         rows = np.flatnonzero(inside)
         order, starts, values = _runs(dense[rows])
-        if not len(values):
-            continue
-        sizes_here = np.diff(np.append(starts, len(order)))
-        rank = np.arange(len(order)) - np.repeat(starts, sizes_here)
-        grouped[cursor[np.repeat(values, sizes_here)] + rank] = part.start + rows[order]
-        cursor[values] += sizes_here
+        if len(values):
+            sizes_here = np.diff(np.append(starts, len(order)))
+            rank = np.arange(len(order)) - np.repeat(starts, sizes_here)
+            grouped[cursor[np.repeat(values, sizes_here)] + rank] = part.start + rows[order]
+            cursor[values] += sizes_here
         release(grouped)
         release(chunk)
     spans = {int(i): (int(begin[k]), int(begin[k + 1])) for k, i in enumerate(ids.tolist())}

@@ -93,8 +93,9 @@ def lean_or_exported(model: InversionNet, attrs: tuple[str, ...], from_depth: bo
     return FromDepth(model) if from_depth else Exported(model, attrs)
 
 
-def export_onnx(module: nn.Module, path: Path, net: str) -> None:
-    """Write `module` to `path` with dynamic H and W (multiples of 64; from depth: and C)."""
+def export_onnx(module: nn.Module, path: Path, net: str) -> str:
+    """Write `module` to `path` with dynamic H and W (multiples of 64; from depth: and C);
+    returns the manifest's "graph": "lean" (lean.py) or "full"."""
     attrs = FULL if _any_channels(module) else module.attrs
     x = torch.from_numpy(example_input(attrs, SIZE_MULTIPLE, SIZE_MULTIPLE))
     names, args = ["features"], (x,)
@@ -116,6 +117,7 @@ def export_onnx(module: nn.Module, path: Path, net: str) -> None:
             output_names=["out"],
             dynamic_axes=axes,
         )
+    return "lean" if isinstance(module, Lean) else "full"
 
 
 def parity(module: Exported, path: Path, net: str, h: int = 128, w: int = 192, attrs=None) -> float:
@@ -184,7 +186,6 @@ def manifest_entry(cfg: FitConfig, state: dict, variant: str, path: Path, diff: 
         },
         "validation": validation,
         "parity_max_abs_diff": diff,
-        "graph": "lean" if cfg.shared and cfg.fill else "full",  # see lean.py
     }
 
 
@@ -219,7 +220,7 @@ def export_from_depth(
     """One `visib_depth.onnx` (depth read, any channel count) listed for every variant."""
     module = FromDepth(model)
     path = models_dir / "visib_depth.onnx"
-    export_onnx(lean_or_exported(model, ("z",), from_depth=True), path, cfg.net)
+    graph = export_onnx(lean_or_exported(model, ("z",), from_depth=True), path, cfg.net)
     if weights == "fp16":
         store_fp16(path)
     diff = max(parity(module, path, cfg.net, attrs=VARIANTS[v]) for v in variants)
@@ -227,7 +228,7 @@ def export_from_depth(
         raise RuntimeError(f"{path.name}: onnxruntime differs from torch by {diff:.2e}")
     entries = []
     for variant in variants:
-        entry = manifest_entry(cfg, state, "z", path, diff) | {"weights": weights}
+        entry = manifest_entry(cfg, state, "z", path, diff) | {"weights": weights, "graph": graph}
         z_scores = entry["validation"]
         entry |= {
             "variant": variant,
@@ -269,12 +270,13 @@ def export_checkpoint(
     for variant in variants:
         module = Exported(model, VARIANTS[variant])
         path = models_dir / f"{cfg.net}_{variant}.onnx"
-        export_onnx(lean_or_exported(model, VARIANTS[variant]), path, cfg.net)
+        graph = export_onnx(lean_or_exported(model, VARIANTS[variant]), path, cfg.net)
         if weights == "fp16":
             store_fp16(path)
         diff = parity(module, path, cfg.net)
         if not diff <= PARITY_TOL:
             raise RuntimeError(f"{path.name}: onnxruntime differs from torch by {diff:.2e}")
-        entries.append(manifest_entry(cfg, state, variant, path, diff) | {"weights": weights})
+        entry = manifest_entry(cfg, state, variant, path, diff)
+        entries.append(entry | {"weights": weights, "graph": graph})
     write_manifest(models_dir, entries)
     return entries
