@@ -52,18 +52,18 @@ def session(path: Path) -> ort.InferenceSession:
 
 
 def feeds(sess: ort.InferenceSession, attrs: tuple[str, ...], h: int, w: int) -> dict:
-    """A feature-map-like input (export.example_input) and, for RefineNet, a coarse image."""
-    from sfmaudit.train.export import example_input
+    """A feature-map-like input (export.example_input) in the form the graph reads and, for
+    RefineNet, a coarse image."""
+    from sfmaudit.train.export import example_input, graph_feeds
 
-    out = {"features": example_input(attrs, h, w, seed=3)}
-    if len(sess.get_inputs()) == 2:
-        coarse = np.random.default_rng(4).uniform(-0.9, 0.9, (1, 3, h, w)).astype(np.float32)
-        out["coarse"] = coarse
-    return out
+    coarse = np.random.default_rng(4).uniform(-0.9, 0.9, (1, 3, h, w)).astype(np.float32)
+    names = [i.name for i in sess.get_inputs()]
+    return graph_feeds(names, example_input(attrs, h, w, seed=3), attrs, coarse)
 
 
 def conv_macs(path: Path, feed: dict) -> float:
-    """Multiply-accumulates of the graph's Conv nodes at the shapes of `feed`."""
+    """Multiply-accumulates of the graph's Conv and MatMul (lean.SparseConv) nodes at the
+    shapes of `feed`."""
     model = onnx.load(str(path))
     for inp in model.graph.input:
         dims = inp.type.tensor_type.shape.dim
@@ -78,6 +78,10 @@ def conv_macs(path: Path, feed: dict) -> float:
     weights = {i.name: list(i.dims) for i in model.graph.initializer}
     total = 0.0
     for node in model.graph.node:
+        if node.op_type == "MatMul":
+            (n, k), m = shapes[node.input[0]], shapes[node.output[0]][-1]
+            # rows of one stride-2 parity class are data-dependent: a quarter of the points
+            total += (n or len(feed["pixels"]) / 4) * k * m
         if node.op_type != "Conv":
             continue
         w = node.input[1]

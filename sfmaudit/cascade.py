@@ -67,6 +67,24 @@ def num_channels(attrs: tuple[str, ...]) -> int:
     return 1 + 128 * ("D" in attrs) + 3 * ("C" in attrs)
 
 
+def split_descriptors(features: np.ndarray, attrs: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """A dense (1, C, H, W) input of `attrs` as a graph that reads descriptors apart takes it.
+
+    "features": the other channels; "descriptors": (N, 128) rows of the points (depth > 0);
+    "pixels": (N,) their row-major index in the frame. Without D, the input as it is.
+    """
+    if "D" not in attrs:
+        return {"features": features}
+    pixels = np.flatnonzero(features[0, 0] > 0)
+    rows = features[0, 1:129].reshape(128, -1)[:, pixels].T
+    rest = np.delete(features, np.s_[1:129], axis=1)
+    return {
+        "features": np.ascontiguousarray(rest),
+        "descriptors": np.ascontiguousarray(rows, np.float32),
+        "pixels": pixels.astype(np.int64),
+    }
+
+
 def sha256_file(path: Path) -> str:
     """Hex sha256 of a file, read in chunks."""
     digest = hashlib.sha256()
@@ -245,16 +263,31 @@ class Network:
         self.memo: dict = {}  # see Cascade.visibility
         self._check_inputs()
 
+    @property
+    def sparse(self) -> bool:
+        """Whether the graph reads descriptors as the points' rows ("descriptors", "pixels")."""
+        return "descriptors" in self.inputs
+
     def _check_inputs(self) -> None:
         """The graph's inputs must be what the manifest format promises for this net."""
+        attrs = tuple(self.entry.variant)
+        if self.sparse:
+            want = ["features", "descriptors", "pixels"] + ["coarse"] * (self.entry.net == "refine")
+            if "D" not in attrs or sorted(self.inputs) != sorted(want):
+                raise InputError(
+                    self.entry.path,
+                    f"{self.entry.net} model for {self.entry.variant} has inputs "
+                    f"{', '.join(self.inputs)}, want {', '.join(want)}",
+                )
+            attrs = tuple(a for a in attrs if a != "D")
         want = 2 if self.entry.net == "refine" else 1
-        if len(self.inputs) != want:
+        if not self.sparse and len(self.inputs) != want:
             raise InputError(
                 self.entry.path,
                 f"{self.entry.net} model has {len(self.inputs)} inputs, want {want}",
             )
         shape = self.session.get_inputs()[self._index("features")].shape
-        channels = num_channels(tuple(self.entry.variant))
+        channels = num_channels(attrs)
         if len(shape) != 4 or (isinstance(shape[1], int) and shape[1] != channels):
             raise InputError(
                 self.entry.path,
@@ -263,17 +296,16 @@ class Network:
             )
 
     def _index(self, role: str) -> int:
-        """Position of the 'features' or 'coarse' input (by name, else by order)."""
+        """Position of an input by name, else ('features', 'coarse') by order."""
         if role in self.inputs:
             return self.inputs.index(role)
         return 0 if role == "features" else 1
 
-    def __call__(self, features: np.ndarray, coarse: np.ndarray | None = None) -> np.ndarray:
-        """Run on (1, C, H, W) features (and the coarse output, for RefineNet)."""
-        feeds = {self.inputs[self._index("features")]: features}
-        if coarse is not None:
-            feeds[self.inputs[self._index("coarse")]] = coarse
-        (out,) = self.session.run([self.output], feeds)
+    def __call__(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        """Run on inputs by role: "features" (1, C, H, W), "descriptors" and "pixels" where
+        the graph reads them apart, "coarse" for RefineNet."""
+        named = {self.inputs[self._index(role)]: x for role, x in feeds.items()}
+        (out,) = self.session.run([self.output], named)
         return np.asarray(out, np.float32)
 
 
@@ -342,7 +374,7 @@ class Cascade:
             if key in self.visib.memo:
                 return self.visib.memo[key]
             attrs = ("z",)  # it reads channel 0 of any input: lay out no other
-        logit = self.visib(self._padded(fm.channels(attrs)[None]))
+        logit = self.visib(self._feeds(fm, attrs, self.visib))
         out = sigmoid(logit[0, 0, :h, :w])
         if key is not None:
             self.visib.memo.clear()  # one view at a time: hold the last answer only
@@ -353,17 +385,27 @@ class Cascade:
         """(H, W, 3) image in [0, 1] from the (already visibility-filtered) feature map."""
         timings = {} if timings is None else timings
         h, w = fm.depth.shape
-        features = self._padded(fm.channels(self.attrs)[None])
+        feeds = self._feeds(fm, self.attrs, self.coarse)
         start = time.perf_counter()
-        coarse = self.coarse(features)
+        coarse = self.coarse(feeds)
         timings["coarse_s"] = time.perf_counter() - start
         if self.refine is None:
             return to_image(coarse[:, :, :h, :w])
+        if self.refine.sparse != self.coarse.sparse:
+            feeds = self._feeds(fm, self.attrs, self.refine)
         start = time.perf_counter()
         # RefineNet sees the same filtered features plus CoarseNet's raw tanh output.
-        refined = self.refine(features, coarse)
+        refined = self.refine(feeds | {"coarse": coarse})
         timings["refine_s"] = time.perf_counter() - start
         return to_image(refined[:, :, :h, :w])
+
+    def _feeds(self, fm: FeatureMap, attrs: tuple[str, ...], net: Network) -> dict:
+        """`net`'s inputs for the `attrs` of `fm`, padded to the nets' size multiple."""
+        if not (net.sparse and "D" in attrs):
+            return {"features": self._padded(fm.channels(attrs)[None])}
+        features = self._padded(fm.channels(tuple(a for a in attrs if a != "D"))[None])
+        descriptors, pixels = fm.descriptor_rows(features.shape[3])
+        return {"features": features, "descriptors": descriptors, "pixels": pixels}
 
     def _padded(self, features: np.ndarray) -> np.ndarray:
         """Features padded with empty pixels to the nets' size multiple (any frame fits)."""

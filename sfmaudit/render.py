@@ -120,6 +120,15 @@ class FeatureMap:
             rgb=None if self.rgb is None else np.where(mask[..., None], self.rgb, 0),
         )
 
+    def descriptor_rows(self, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 128) float32 SIFT of the points, scaled as `channels` lays it out, and (N,)
+        their row-major pixel index in a frame `width` wide (a net's padded input)."""
+        if self.sift is None:
+            raise ValueError("attribute D requested but not in the map")
+        rows, cols = np.nonzero(self.valid)
+        scaled = self.sift[rows, cols].astype(np.float32) * np.float32(2 / 255) - 1
+        return scaled, rows.astype(np.int64) * width + cols
+
     def channels(self, attrs: tuple[str, ...] | None = None) -> np.ndarray:
         """(C, H, W) float32 network input for `attrs` (default: all present), in fixed order."""
         attrs = self.attributes if attrs is None else attrs

@@ -10,9 +10,11 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+import torch.nn.functional as F
 from click.testing import CliRunner
 from conftest import EXAMPLE
 
+from sfmaudit.cascade import split_descriptors
 from sfmaudit.cli import main
 from sfmaudit.scores import score
 from sfmaudit.train.export import PARITY_TOL, Exported, FromDepth, example_input, sha256
@@ -24,12 +26,13 @@ from sfmaudit.train.fit import (
     load_checkpoint,
     presence,
 )
-from sfmaudit.train.lean import Block, BlockConv, Lean
+from sfmaudit.train.lean import Block, BlockConv, Lean, SparseConv, Subpixel
 from sfmaudit.train.losses import ssim_loss
 from sfmaudit.train.nets import (
     VARIANTS,
     Discriminator,
     InversionNet,
+    conv,
     expand_variant,
     in_channels,
     normalise_depth,
@@ -245,7 +248,10 @@ def _check_manifest(models, entries):
         } <= set(e)
         assert e["file"] == f"{e['net']}_{e['variant']}.onnx"
         assert e["sha256"] == sha256(models / e["file"])
-        c = in_channels(VARIANTS[e["variant"]])
+        # A lean graph takes descriptors as the points' rows, beside the other channels.
+        apart = "descriptors" in e["inputs"]
+        assert apart == ("D" in e["variant"] and e.get("graph") == "lean")
+        c = in_channels(tuple(a for a in VARIANTS[e["variant"]] if not (apart and a == "D")))
         assert e["inputs"]["features"] == f"1x{c}xHxW" and e["output"] == "out"
         assert ("coarse" in e["inputs"]) == (e["net"] == "refine")
         assert e["size_multiple"] == 64
@@ -366,9 +372,12 @@ def test_lean_export_computes_the_trained_nets_function(net, variant):
     coarse = torch.tanh(torch.randn(1, 3, 64, 128)) if net == "refine" else None
     with torch.no_grad():
         if net == "visib":  # from depth: any channel count in, channel 0 read
-            want, got = FromDepth(model)(x, coarse), Lean(model, ("z",), read=("z",))(x, coarse)
+            want, lean = FromDepth(model)(x, coarse), Lean(model, ("z",), read=("z",))
+            feeds = {"features": x}
         else:
-            want, got = Exported(model, attrs)(x, coarse), Lean(model, attrs)(x, coarse)
+            want, lean = Exported(model, attrs)(x, coarse), Lean(model, attrs)
+            feeds = {k: torch.from_numpy(v) for k, v in split_descriptors(x.numpy(), attrs).items()}
+        got = lean(*[coarse if n == "coarse" else feeds[n] for n in lean.input_names])
     assert want.abs().max() > 1e-2  # a net that outputs something
     assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
 
@@ -378,13 +387,47 @@ def test_lean_skips_absent_inputs_and_refuses_a_bad_layout():
     first = model.unet.encoder[0][0]
     assert first.in_channels == 1 + 128 + 3 + 2 + 4 + 4
     # z alone: depth and the fills; D, C, the code and the (zero) flags dropped. With all
-    # three, the flags' constant planes fold into one plane of ones.
-    assert [w.shape[1] for w in Lean(model, ("z",)).first.weights] == [1, 4]
-    assert [w.shape[1] for w in Lean(model, FULL_ATTRS).first.weights] == [1, 128, 3, 4, 4, 1]
+    # three, the descriptors' empty value (-1) and the flags fold into one plane of ones,
+    # and the descriptors themselves go through SparseConv.
+    assert Lean(model, ("z",)).first.weight.shape[1] == 1 + 4
+    assert Lean(model, FULL_ATTRS).first.weight.shape[1] == 1 + 3 + 4 + 4 + 1
+    assert Lean(model, FULL_ATTRS).input_names == ["features", "descriptors", "pixels"]
     with pytest.raises(ValueError, match="blocks hold 5 channels"):
         BlockConv(first, [Block(1), Block(4)])
     with pytest.raises(ValueError, match="shared net with fills"):
         Lean(InversionNet("coarse", FULL_ATTRS, 1 / 16), FULL_ATTRS)
+
+
+def test_blocked_convs_get_zero_planes_up_to_onnxruntimes_channel_block():
+    conv = torch.nn.Conv2d(25, 32, 3, padding=1)
+    lean = BlockConv(conv, [Block(20), Block(5)])
+    assert lean.weight.shape[1] == 32 and not lean.weight[:, 25:].any()
+    x = [torch.randn(1, 20, 8, 8), torch.randn(1, 5, 8, 8)]
+    assert torch.allclose(lean(x), conv(torch.cat(x, 1)), atol=1e-6)
+
+
+@pytest.mark.parametrize("stride, kernel", [(1, 3), (2, 4)])
+def test_a_sparse_conv_of_a_few_points_equals_the_dense_conv_borders_included(stride, kernel):
+    gen = torch.Generator().manual_seed(3)
+    weight = torch.randn(6, 5, kernel, kernel, generator=gen)
+    h, w = 8, 12
+    pixels = torch.tensor([0, 5, w - 1, w, 3 * w + 7, h * w - w, h * w - 1])  # corners, edges
+    values = torch.randn(len(pixels), 5, generator=gen)
+    dense = torch.zeros(5, h * w)
+    dense[:, pixels] = values.t()
+    want = F.conv2d(dense.reshape(1, 5, h, w), weight, None, stride, 1)
+    got = SparseConv(weight, stride, 1)(values, pixels, h, w)
+    assert torch.allclose(got, want, atol=1e-5)
+    none = SparseConv(weight, stride, 1)(values[:0], pixels[:0], h, w)
+    assert none.shape == want.shape and not none.any()
+
+
+@pytest.mark.parametrize("leaky", [False, True])
+def test_a_subpixel_decoder_layer_equals_the_upsampled_conv(leaky):
+    layer = _randomised(torch.nn.Sequential(*conv(6, 4, leaky)), 5)
+    x = torch.randn(1, 6, 5, 7)
+    want = layer(F.interpolate(x, scale_factor=2.0, mode="nearest"))
+    assert torch.allclose(Subpixel(layer)(x), want, atol=1e-5)
 
 
 def test_fit_refuses_to_overwrite_a_run_and_a_bad_variant(cache, tmp_path):

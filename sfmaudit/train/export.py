@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..cascade import split_descriptors
 from .fit import FitConfig, load_checkpoint
 from .lean import Lean
 from .nets import (
@@ -93,16 +94,24 @@ def lean_or_exported(model: InversionNet, attrs: tuple[str, ...], from_depth: bo
     return FromDepth(model) if from_depth else Exported(model, attrs)
 
 
+def graph_feeds(names: list[str], x: np.ndarray, attrs, coarse: np.ndarray | None = None):
+    """Inputs by name for a graph reading `names`, from the dense input `x` of `attrs`."""
+    feeds = split_descriptors(x, attrs) if "descriptors" in names else {"features": x}
+    return feeds | ({"coarse": coarse} if "coarse" in names else {})
+
+
 def export_onnx(module: nn.Module, path: Path, net: str) -> str:
-    """Write `module` to `path` with dynamic H and W (multiples of 64; from depth: and C);
-    returns the manifest's "graph": "lean" (lean.py) or "full"."""
+    """Write `module` to `path` with dynamic H and W (multiples of 64; from depth: and C; the
+    number of points N of a descriptor input); returns the manifest's "graph": "lean"
+    (lean.py) or "full"."""
     attrs = FULL if _any_channels(module) else module.attrs
-    x = torch.from_numpy(example_input(attrs, SIZE_MULTIPLE, SIZE_MULTIPLE))
-    names, args = ["features"], (x,)
-    if net == "refine":
-        names.append("coarse")
-        args = (x, torch.zeros(1, 3, SIZE_MULTIPLE, SIZE_MULTIPLE))
-    axes = {n: {2: "H", 3: "W"} for n in [*names, "out"]}
+    x = example_input(attrs, SIZE_MULTIPLE, SIZE_MULTIPLE)
+    names = getattr(module, "input_names", ["features", *["coarse"] * (net == "refine")])
+    coarse = np.zeros((1, 3, SIZE_MULTIPLE, SIZE_MULTIPLE), np.float32)
+    feeds = graph_feeds(names, x, attrs, coarse)
+    args = tuple(torch.from_numpy(feeds[n]) for n in names)
+    axes = {n: {2: "H", 3: "W"} for n in names if n in ("features", "coarse")}
+    axes |= {"out": {2: "H", 3: "W"}} | {n: {0: "N"} for n in ("descriptors", "pixels")}
     if _any_channels(module):
         axes["features"][1] = "C"
     with warnings.catch_warnings():
@@ -113,9 +122,12 @@ def export_onnx(module: nn.Module, path: Path, net: str) -> str:
             str(path),
             dynamo=False,
             opset_version=OPSET,
+            # Lean's decoder derives its phase kernels from the stored 3x3 weights in the
+            # graph (onnxruntime folds them at load), so files keep the trained nets' size.
+            do_constant_folding=not isinstance(module, Lean),
             input_names=names,
             output_names=["out"],
-            dynamic_axes=axes,
+            dynamic_axes={k: v for k, v in axes.items() if k in [*names, "out"]},
         )
     return "lean" if isinstance(module, Lean) else "full"
 
@@ -128,17 +140,18 @@ def parity(module: Exported, path: Path, net: str, h: int = 128, w: int = 192, a
     """
     import onnxruntime as ort
 
-    x = example_input(attrs or module.attrs, h, w, seed=1)
-    feeds = {"features": x}
+    attrs = attrs or module.attrs
+    x = example_input(attrs, h, w, seed=1)
     args = [torch.from_numpy(x)]
+    coarse = None
     if net == "refine":
         coarse = np.tanh(np.random.default_rng(2).normal(size=(1, 3, h, w))).astype(np.float32)
-        feeds["coarse"] = coarse
         args.append(torch.from_numpy(coarse))
     with torch.no_grad():
         ref = module.eval()(*args).numpy()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = session.run(["out"], feeds)[0]
+    names = [i.name for i in session.get_inputs()]
+    got = session.run(["out"], graph_feeds(names, x, attrs, coarse))[0]
     if got.shape != ref.shape:
         raise RuntimeError(f"{path.name}: onnxruntime gave {got.shape}, torch {ref.shape}")
     if net == "visib":  # what the scan thresholds is the probability, not the logit's scale
@@ -157,7 +170,16 @@ def sha256(path: Path) -> str:
 
 def manifest_entry(cfg: FitConfig, state: dict, variant: str, path: Path, diff: float) -> dict:
     """One `models` entry of manifest.json."""
-    inputs = {"features": f"1x{in_channels(VARIANTS[variant])}xHxW"}
+    import onnx
+
+    attrs = VARIANTS[variant]
+    names = [i.name for i in onnx.load(str(path), load_external_data=False).graph.input]
+    if "descriptors" in names:  # lean.Lean: the points' descriptors apart
+        attrs = tuple(a for a in attrs if a != "D")
+    inputs = {"features": f"1x{in_channels(attrs)}xHxW"}
+    if "descriptors" in names:
+        inputs["descriptors"] = "Nx128: the SIFT of the N pixels with depth > 0, scaled as sift"
+        inputs["pixels"] = "N int64: their row-major index in features' HxW"
     if cfg.net == "refine":
         inputs["coarse"] = "1x3xHxW"
     last = (state["history"] or [{}])[-1]
