@@ -30,7 +30,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
-from onnx import helper, numpy_helper, shape_inference  # noqa: E402
+from onnx import helper, numpy_helper  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -62,32 +62,34 @@ def feeds(sess: ort.InferenceSession, attrs: tuple[str, ...], h: int, w: int) ->
 
 
 def conv_macs(path: Path, feed: dict) -> float:
-    """Multiply-accumulates of the graph's Conv and MatMul (lean.SparseConv) nodes at the
-    shapes of `feed`."""
+    """Multiply-accumulates of the graph's Conv and MatMul (lean.SparseConv) nodes on `feed`.
+
+    Shapes come from a run with every operand exposed as an output (exact where a shape
+    depends on the data, as a parity class's rows in SparseConv do), optimisations off so the
+    nodes stay as written.
+    """
     model = onnx.load(str(path))
-    for inp in model.graph.input:
-        dims = inp.type.tensor_type.shape.dim
-        for d, n in zip(dims, feed[inp.name].shape, strict=True):
-            d.Clear()
-            d.dim_value = n
-    model = shape_inference.infer_shapes(model, data_prop=True)
-    shapes = {
-        v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
-        for v in [*model.graph.value_info, *model.graph.output]
-    }
-    weights = {i.name: list(i.dims) for i in model.graph.initializer}
+    nodes = [n for n in model.graph.node if n.op_type in ("Conv", "MatMul")]
+    names = list(dict.fromkeys(x for n in nodes for x in (n.input[0], n.input[1], n.output[0])))
+    known = {o.name for o in model.graph.output} | {i.name for i in model.graph.input}
+    known |= {i.name for i in model.graph.initializer}
+    exposed = [x for x in names if x not in known]
+    model.graph.output.extend(helper.make_empty_tensor_value_info(x) for x in exposed)
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    options.intra_op_num_threads = 1
+    sess = ort.InferenceSession(model.SerializeToString(), options, ["CPUExecutionProvider"])
+    shapes = dict(zip(exposed, (x.shape for x in sess.run(exposed, feed)), strict=True))
+    shapes |= {k: v.shape for k, v in feed.items()}
+    shapes |= {i.name: tuple(i.dims) for i in model.graph.initializer}
     total = 0.0
-    for node in model.graph.node:
+    for node in nodes:
+        a, b, out = (shapes[x] for x in (node.input[0], node.input[1], node.output[0]))
         if node.op_type == "MatMul":
-            (n, k), m = shapes[node.input[0]], shapes[node.output[0]][-1]
-            # rows of one stride-2 parity class are data-dependent: a quarter of the points
-            total += (n or len(feed["pixels"]) / 4) * k * m
-        if node.op_type != "Conv":
-            continue
-        w = node.input[1]
-        cout, cin, kh, kw = weights.get(w) or shapes[w]  # lean: sliced weights
-        _, _, oh, ow = shapes[node.output[0]]
-        total += cout * cin * kh * kw * oh * ow
+            total += a[0] * a[1] * b[1]
+        else:
+            cout, cin, kh, kw = b
+            total += cout * cin * kh * kw * out[2] * out[3]
     return total
 
 
@@ -164,13 +166,14 @@ def measure(args: argparse.Namespace) -> list[dict]:
                 entry = manifest.find(net, variant)
                 lean, ref = session(entry.path), session(full_path)
                 feed = feeds(lean, VARIANTS[variant], h, w)
-                got, want = lean.run(None, feed)[0], ref.run(None, feed)[0]
+                full_feed = feeds(ref, VARIANTS[variant], h, w)  # the same input, dense
+                got, want = lean.run(None, feed)[0], ref.run(None, full_feed)[0]
                 if net == "visib":
                     got, want = 1 / (1 + np.exp(-got)), 1 / (1 + np.exp(-want))
                 times = {"lean": [], "full": []}
                 for _ in range(args.repeats):
                     times["lean"].append(run_ms(lean, feed))
-                    times["full"].append(run_ms(ref, feed))
+                    times["full"].append(run_ms(ref, full_feed))
                 med = {k: float(np.median(v)) for k, v in times.items()}
                 macs = conv_macs(entry.path, feed)
                 rows.append(
@@ -184,8 +187,8 @@ def measure(args: argparse.Namespace) -> list[dict]:
                         "max_diff": float(np.abs(got - want).max()),
                         "gmacs": macs / med["lean"] / 1e6,
                         "peak_gmacs": peak,
-                        "full_gmacs": conv_macs(full_path, feed) / 1e9,
-                        "full_rate": conv_macs(full_path, feed) / med["full"] / 1e6,
+                        "full_gmacs": conv_macs(full_path, full_feed) / 1e9,
+                        "full_rate": conv_macs(full_path, full_feed) / med["full"] / 1e6,
                         "lean_gmac": macs / 1e9,
                     }
                 )
@@ -199,23 +202,28 @@ def markdown(rows: list[dict], repeats: int) -> str:
         "# Inference: the shipped (lean) cascade against the trained nets' full graphs",
         "",
         "`python bench/inference.py`: one onnxruntime thread, median of "
-        f"{repeats} alternating runs, feature-map-like inputs (`export.example_input`). "
-        "192x256 is what the nets see in `scan --size 512` of a 4:3 frame. *conv peak* is "
-        "this CPU's conv throughput: the fastest run of plain 3×3 convs of the nets' shapes "
-        "(64→64 at the size, 128→128 at half, 256→128 at a quarter); *of peak* is the graph's "
-        "Conv MACs per second over it. Shared, noisy 2-core machine: read the "
-        "ratios.",
+        f"{repeats} alternating runs, feature-map-like inputs (`export.example_input`: 20 % "
+        "of the pixels hold a point). 192x256 is what the nets see in `scan --size 512` of a "
+        "4:3 frame. The lean graph (`sfmaudit/train/lean.py`) computes the same function with "
+        "fewer multiply-adds: only the present inputs, descriptors as the points' rows, "
+        "sub-pixel decoder convs. *conv peak* is this CPU's conv throughput: the fastest run "
+        "of plain 3×3 convs of the nets' shapes (64→64 at the size, 128→128 at half, "
+        "256→128 at a quarter); *of peak* is the graph's own Conv and MatMul MACs per second "
+        "over it; *effective* is the full graph's MACs per second of the lean run over it "
+        "(above 1: faster than any graph that did the full graph's work). Shared, noisy "
+        "2-core machine: read the ratios.",
         "",
-        "| net | variant | size | full ms | lean ms | speed-up | max diff | conv GMAC full → lean "
-        "| conv peak GMAC/s | of peak: full → lean |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| net | variant | size | full ms | lean ms | speed-up | max diff | GMAC full → lean "
+        "| conv peak GMAC/s | of peak: full → lean | effective |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         out.append(
             f"| {r['net']} | {r['variant']} | {r['size']} | {r['full_ms']:.0f} | "
             f"{r['lean_ms']:.0f} | {r['speedup']:.2f}× | {r['max_diff']:.1e} | "
             f"{r['full_gmacs']:.2f} → {r['lean_gmac']:.2f} | {r['peak_gmacs']:.1f} | "
-            f"{r['full_rate'] / r['peak_gmacs']:.2f} → {r['gmacs'] / r['peak_gmacs']:.2f} |"
+            f"{r['full_rate'] / r['peak_gmacs']:.2f} → {r['gmacs'] / r['peak_gmacs']:.2f} | "
+            f"{r['full_gmacs'] * 1e3 / r['lean_ms'] / r['peak_gmacs']:.2f} |"
         )
     small = [r for r in rows if r["size"] == "192x256"]
     full = sum(r["full_ms"] * (3 if r["net"] == "visib" else 1) for r in small)

@@ -26,6 +26,7 @@ from sfmaudit.cascade import (
     num_channels,
     parse_attrs,
     sigmoid,
+    split_descriptors,
     variant_key,
 )
 from sfmaudit.errors import InputError
@@ -461,3 +462,22 @@ def test_a_whole_frame_of_any_size_goes_through_the_nets_and_comes_back_at_its_s
     np.testing.assert_allclose(
         out[ys, xs], 0.5 * (fm.rgb[ys, xs] / 127.5 - 1) * 0.5 + 0.5, atol=0.02
     )
+
+
+def test_a_graph_reading_descriptors_apart_gets_the_rows_the_dense_layout_holds(sfm, models):
+    from sfmaudit.render import Crop, render
+
+    image = sfm.images[min(sfm.images)]
+    crop = Crop.full(sfm.cameras[image.camera_id].width, sfm.cameras[image.camera_id].height, 100)
+    fm = render(sfm, sfm.cameras[image.camera_id], image.cam_from_world, crop)
+    cascade = load_cascade(
+        load_manifest(models), ("z", "D", "C"), SessionCache(1), visib=False, refine=False
+    )
+    attrs = ("z", "D", "C")
+    dense = cascade._feeds(fm, attrs, types.SimpleNamespace(sparse=False))["features"]
+    apart = cascade._feeds(fm, attrs, types.SimpleNamespace(sparse=True))
+    assert dense.shape[2:] == (128, 192)  # padded to the nets' multiple: pixels index that frame
+    want = split_descriptors(dense, attrs)
+    assert len(apart["pixels"]) == int(fm.valid.sum()) > 0
+    for name in ("features", "descriptors", "pixels"):
+        np.testing.assert_array_equal(apart[name], want[name])

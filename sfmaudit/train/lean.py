@@ -83,8 +83,8 @@ class BlockConv(nn.Module):
         weight = torch.cat(parts + [planes] * self.ones, 1)
         # onnxruntime's blocked (NCHWc) convs take fewer than 16 input channels or a multiple
         # of 16; other counts fall back to a kernel 2-4x slower: pad with zero planes.
-        cin = weight.shape[1]
-        self.zeros = 0 if cin < CHANNEL_BLOCK or len(parts) + self.ones == 1 else -cin % 16
+        cin, concatenated = weight.shape[1], len(parts) + self.ones > 1
+        self.zeros = -cin % CHANNEL_BLOCK if concatenated and cin > CHANNEL_BLOCK else 0
         self.weight = nn.Parameter(F.pad(weight, (0, 0, 0, 0, 0, self.zeros)))
 
     def forward(self, inputs: list[torch.Tensor]) -> torch.Tensor:
