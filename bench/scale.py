@@ -4,7 +4,8 @@ Builds the survey scene of bench/render.py as real COLMAP projects (binary model
 NumPy, a COLMAP 4.x database.db with keypoints and SIFT descriptors for every keypoint, small
 JPEG photos), cached under bench/out/scale/, then for each map:
 
-* `sfmaudit info MAP` as a fresh subprocess: wall time and peak RSS (median of --runs);
+* `sfmaudit info MAP` as a fresh subprocess: wall time and peak RSS (median of --runs), on
+  the binary model and on a text copy (pycolmap's write_text, cached beside it);
 * inside one process: the load split into model read and descriptor gather;
 * render() per camera at 512² against the sort-all baseline, on the loaded map.
 
@@ -211,6 +212,26 @@ def build(points: int, cameras: int, seed: int = 0) -> Path:
     return root
 
 
+def text_copy(root: Path) -> Path:
+    """The same project with its model in COLMAP's text format (pycolmap), made once."""
+    import pycolmap
+
+    text = OUT / f"{root.name}_txt"
+    model = text / "sparse" / "0"
+    stamp = text / "built.json"
+    want = json.loads((root / "built.json").read_text())
+    if stamp.is_file() and json.loads(stamp.read_text()) == want:
+        return text
+    model.mkdir(parents=True, exist_ok=True)
+    pycolmap.Reconstruction(str(root / "sparse" / "0")).write_text(str(model))
+    for name in ("database.db", "images"):  # shared with the binary project
+        link = text / name
+        if not link.is_symlink():
+            link.symlink_to((root / name).resolve())
+    stamp.write_text(json.dumps(want))
+    return text
+
+
 # ---------------------------------------------------------------- measuring
 
 
@@ -261,6 +282,7 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
     """Everything this bench reports for one map."""
     root = build(points, cameras)
     infos = [info_run(root) for _ in range(runs)]
+    texts = [info_run(text_copy(root)) for _ in range(runs)]
     starts = [first_camera_run(root) for _ in range(runs)]
     split, sfm = load_split(root)
     timing = render_bench.time_views(sfm, render_bench.spread_views(sfm, views), size, 3)
@@ -277,6 +299,9 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
         "info_wall_runs_s": [r["wall_s"] for r in infos],
         "info_peak_mib": float(max(r["peak_mib"] for r in infos)),
         "info_anon_mib": float(max(r["anon_mib"] for r in infos)),
+        "text_info_wall_s": float(np.median([r["wall_s"] for r in texts])),
+        "text_info_peak_mib": float(max(r["peak_mib"] for r in texts)),
+        "text_info_anon_mib": float(max(r["anon_mib"] for r in texts)),
         "scan1_wall_s": float(np.median([r["wall_s"] for r in starts])),
         "scan1_peak_mib": float(max(r["peak_mib"] for r in starts)),
         "scan1_anon_mib": float(max(r["anon_mib"] for r in starts)),
@@ -402,6 +427,24 @@ def table(rows: list[dict], size: int) -> str:
             f"{r['info_wall_s'] / r['points'] * 1e6:.2f} | {t['median_ours_s'] * 1e3:.1f} | "
             f"{t['median_baseline_s'] * 1e3:.1f} | {t['median_ratio']:.1f}× |"
         )
+    texts = [r for r in rows if "text_info_wall_s" in r]
+    if texts:
+        out += [
+            "",
+            "The same maps with the model in COLMAP's text format (written by pycolmap; same "
+            "database and photos), `info` measured the same way:",
+            "",
+            "| map | points3D.txt MiB | images.txt MiB | info s | info peak RSS MiB | "
+            "info peak anon MiB |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in texts:
+            model = OUT / f"{r['map']}_txt" / "sparse" / "0"
+            mib = [(model / f).stat().st_size / 2**20 for f in ("points3D.txt", "images.txt")]
+            out.append(
+                f"| {r['map']} | {mib[0]:.0f} | {mib[1]:.0f} | {r['text_info_wall_s']:.2f} | "
+                f"{r['text_info_peak_mib']:.0f} | {r['text_info_anon_mib']:.0f} |"
+            )
     return "\n".join(out) + "\n"
 
 

@@ -215,38 +215,105 @@ def _next_length(data: bytes) -> int:
     return _U64.unpack_from(data, 43)[0] if len(data) >= _POINT_HEAD else 0
 
 
-def read_points3D_txt(path: Path) -> PointArrays:
-    """Parse points3D.txt, raising InputError naming the bad line."""
-    ids, xyz, rgb, err, lengths, elements = [], [], [], [], [], []
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip() or line.startswith("#"):
-                continue
-            parts = line.split()
+_INT64 = 1 << 63
+_TEXT_BATCH = 1 << 15  # points3D.txt lines parsed at once
+
+
+def _point_fields(parts: list[bytes]) -> tuple[int, list[float], list[int], float, list[int]]:
+    """id, xyz, rgb, error and flattened track (image_id, point2D_idx pairs) of one line."""
+    if len(parts) < 8 or (len(parts) - 8) % 2:
+        raise ValueError("wrong number of fields")
+    ints = [int(parts[0]), *(int(v) for v in parts[4:7]), *(int(v) for v in parts[8:])]
+    if any(not -_INT64 <= v < _INT64 for v in ints):
+        raise ValueError("an integer field out of range")
+    xyz = [float(v) for v in parts[1:4]]
+    return ints[0], xyz, ints[1:4], float(parts[7]), ints[4:]
+
+
+def _point_lines(path: Path, batch: list[tuple[int, bytes]]) -> tuple[np.ndarray, ...]:
+    """ids, xyz, rgb, error, track lengths and (E, 2) track elements of a batch of lines."""
+    parts = [line.split() for _, line in batch]
+    lengths = np.fromiter(map(len, parts), np.int64, len(parts))
+    try:  # NumPy converts a batch at once; a failure is found and named line by line
+        if (lengths < 8).any() or ((lengths - 8) % 2).any():
+            raise ValueError
+        tokens = np.array([t for p in parts for t in p])
+        runs = np.empty(2 * len(parts), np.int64)
+        runs[0::2], runs[1::2] = 8, lengths - 8
+        in_head = np.repeat(np.arange(len(runs)) % 2 == 0, runs)
+        head, track = tokens[in_head].reshape(-1, 8), tokens[~in_head].reshape(-1, 2)
+        ids, rgb = head[:, 0].astype(np.int64), head[:, 4:7].astype(np.int64)
+        xyz, error = head[:, 1:4].astype(np.float64), head[:, 7].astype(np.float64)
+        track = track.astype(np.int64)
+    except (ValueError, OverflowError):
+        fields = []
+        for (lineno, _), p in zip(batch, parts, strict=True):
             try:
-                if len(parts) < 8 or (len(parts) - 8) % 2:
-                    raise ValueError("wrong number of fields")
-                ids.append(int(parts[0]))
-                xyz.append([float(v) for v in parts[1:4]])
-                rgb.append([int(v) for v in parts[4:7]])
-                err.append(float(parts[7]))
-                track = [int(v) for v in parts[8:]]
-            except ValueError as e:
+                fields.append(_point_fields(p))
+            except (ValueError, OverflowError) as e:
                 raise InputError(path, f"line {lineno}: {e}") from None
-            lengths.append(len(track) // 2)
-            elements.extend(track)
-    n = len(ids)
-    offsets = np.zeros(n + 1, np.int64)
-    np.cumsum(np.asarray(lengths, np.int64), out=offsets[1:])
-    pairs = np.asarray(elements, np.int64).reshape(-1, 2)
+        ids = np.array([f[0] for f in fields], np.int64)
+        xyz = np.array([f[1] for f in fields], np.float64).reshape(-1, 3)
+        rgb = np.array([f[2] for f in fields], np.int64).reshape(-1, 3)
+        error = np.array([f[3] for f in fields], np.float64)
+        track = np.array([v for f in fields for v in f[4]], np.int64).reshape(-1, 2)
+    return ids, xyz, rgb, error, (lengths - 8) // 2, track
+
+
+def _batches(path: Path) -> Iterator[list[tuple[int, bytes]]]:
+    """The record lines of a text file, _TEXT_BATCH at a time."""
+    batch: list[tuple[int, bytes]] = []
+    for record in _records(_text_lines(path)):
+        batch.append(record)
+        if len(batch) == _TEXT_BATCH:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def read_points3D_txt(path: Path) -> PointArrays:
+    """Parse points3D.txt, raising InputError naming the bad line.
+
+    Two passes: the points and track elements are counted, then parsed a batch of lines at
+    a time into spilled arrays, so memory beyond the arrays is one batch.
+    """
+    n = e_max = 0
+    for lineno, line in _records(_text_lines(path)):
+        fields = len(line.split())
+        if fields < 8 or (fields - 8) % 2:
+            raise InputError(path, f"line {lineno}: wrong number of fields")
+        n, e_max = n + 1, e_max + (fields - 8) // 2
+    ids, xyz = spilled(n, np.int64), spilled((n, 3), np.float64)
+    rgb, error = spilled((n, 3), np.uint8), spilled(n, np.float64)
+    offsets = spilled(n + 1, np.int64)
+    image_ids, point2D_idxs = spilled(e_max, np.int64), spilled(e_max, np.int64)
+    i = e = 0
+    for batch in _batches(path):
+        got = _point_lines(path, batch)
+        k, m = len(got[0]), len(got[5])
+        if i + k > n or e + m > e_max:
+            raise InputError(path, "changed while it was being read")
+        ids[i : i + k], xyz[i : i + k], error[i : i + k] = got[0], got[1], got[3]
+        rgb[i : i + k] = np.clip(got[2], 0, 255)
+        np.cumsum(got[4], out=offsets[i + 1 : i + k + 1])
+        offsets[i + 1 : i + k + 1] += e
+        image_ids[e : e + m], point2D_idxs[e : e + m] = got[5][:, 0], got[5][:, 1]
+        for a in (ids, xyz, rgb, error, offsets):
+            release(a[i : i + k + 1])
+        for a in (image_ids, point2D_idxs):
+            release(a[e : e + m])
+        i, e = i + k, e + m
+    if (i, e) != (n, e_max):
+        raise InputError(path, "changed while it was being read")
     return PointArrays(
-        point3D_ids=np.asarray(ids, np.int64),
-        xyz=np.asarray(xyz, np.float64).reshape(n, 3),
-        rgb=np.clip(np.asarray(rgb, np.int64).reshape(n, 3), 0, 255).astype(np.uint8),
-        error=np.asarray(err, np.float64),
-        track_offsets=offsets,
-        track_image_ids=pairs[:, 0],
-        track_point2D_idxs=pairs[:, 1],
+        point3D_ids=frozen(ids),
+        xyz=frozen(xyz),
+        rgb=frozen(rgb),
+        error=frozen(error),
+        track_offsets=frozen(offsets),
+        track_image_ids=frozen(image_ids),
+        track_point2D_idxs=frozen(point2D_idxs),
     )
 
 
@@ -385,15 +452,26 @@ def read_images_bin(path: Path) -> ImageArrays:
     )
 
 
-def _text_lines(path: Path) -> list[tuple[int, bytes]]:
-    """(line number, line) of a text model file, undecoded: names need not be UTF-8."""
-    return list(enumerate(_read(path).splitlines(), 1))
+def _text_lines(path: Path) -> Iterator[tuple[int, bytes]]:
+    """(line number, line) of a text model file, streamed and undecoded: names need not be
+    UTF-8, and a map's file is never held whole."""
+    with _open(path) as f:
+        try:
+            for lineno, line in enumerate(f, 1):
+                yield lineno, line.rstrip(b"\r\n")
+        except OSError as e:
+            raise InputError(path, f"cannot read ({e.strerror or e})") from None
 
 
-def _declared(lines: list[tuple[int, bytes]], what: str) -> int | None:
+def _records(lines: Iterator[tuple[int, bytes]]) -> Iterator[tuple[int, bytes]]:
+    """The lines that hold records: neither blank nor comments."""
+    return ((n, line) for n, line in lines if line.strip() and not line.startswith(b"#"))
+
+
+def _declared(path: Path, what: str) -> int | None:
     """The count COLMAP writes in its header comment ('# Number of cameras: 3'), if any."""
     pattern = re.compile(rb"#\s*Number of " + what.encode() + rb"s:\s*(\d+)")
-    for _, line in lines:
+    for _, line in _text_lines(path):
         if not line.startswith(b"#"):
             return None
         found = pattern.match(line)
@@ -402,9 +480,9 @@ def _declared(lines: list[tuple[int, bytes]], what: str) -> int | None:
     return None
 
 
-def _check_declared(path: Path, lines: list[tuple[int, bytes]], found: int, what: str) -> None:
+def _check_declared(path: Path, found: int, what: str) -> None:
     """A text file holding other than the records its header comment announces was cut."""
-    declared = _declared(lines, what)
+    declared = _declared(path, what)
     if declared is not None and declared != found:
         raise InputError(path, f"truncated: the header says {declared} {what}s, found {found}")
 
@@ -435,16 +513,13 @@ def _camera_fields(parts: list[bytes]) -> tuple[tuple, np.ndarray]:
 def read_cameras_txt(path: Path) -> dict[int, pycolmap.Camera]:
     """Parse cameras.txt, raising InputError naming the bad line."""
     cameras: dict[int, pycolmap.Camera] = {}
-    lines = _text_lines(path)
-    for lineno, line in lines:
-        if line.startswith(b"#") or not line.strip():
-            continue
+    for lineno, line in _records(_text_lines(path)):
         try:
             head, params = _camera_fields(line.split())
         except (ValueError, OverflowError) as e:
             raise InputError(path, f"line {lineno}: {e}") from None
         _camera(path, f"line {lineno}", cameras, head, params)
-    _check_declared(path, lines, len(cameras), "camera")
+    _check_declared(path, len(cameras), "camera")
     return cameras
 
 
@@ -467,10 +542,10 @@ def _points2D_fields(line: bytes) -> tuple[np.ndarray, np.ndarray]:
     return values[:, :2].astype(np.float64).astype(np.float32), values[:, 2].astype(np.int64)
 
 
-def _image_records(path: Path, lines: list[tuple[int, bytes]]) -> Iterator[tuple]:
+def _image_records(path: Path) -> Iterator[tuple]:
     """(pose line number, pose line, points line number, points line) of each image."""
     pending = None
-    for lineno, line in lines:
+    for lineno, line in _text_lines(path):
         if pending is not None:  # the POINTS2D line follows, even when it is empty
             yield *pending, lineno, line
             pending = None
@@ -481,24 +556,47 @@ def _image_records(path: Path, lines: list[tuple[int, bytes]]) -> Iterator[tuple
 
 
 def read_images_txt(path: Path) -> ImageArrays:
-    """Parse images.txt (two lines per image), raising InputError naming the bad line."""
-    ids, poses, names, xys, point3D_ids = [], [], [], [], []
-    lines = _text_lines(path)
-    for lineno, line, points_lineno, points_line in _image_records(path, lines):
+    """Parse images.txt (two lines per image), raising InputError naming the bad line.
+
+    Two passes: poses and keypoint counts, then the keypoints into spilled arrays, so memory
+    beyond the arrays is one image's line whatever the file's size.
+    """
+    ids, poses, names, counts = [], [], [], []
+    for lineno, line, points_lineno, points_line in _image_records(path):
         try:
             image_ids, pose, name = _image_fields(line)
-            lineno = points_lineno  # from here on, a failure is on the POINTS2D line
-            xy, pids = _points2D_fields(points_line)
+            values = len(points_line.split())
+            if values % 3:
+                raise InputError(
+                    path,
+                    f"line {points_lineno}: POINTS2D holds {values} values, not "
+                    "(X, Y, POINT3D_ID) triples",
+                )
         except (ValueError, OverflowError) as e:
             raise InputError(path, f"line {lineno}: {e}") from None
         ids.append(image_ids)
         poses.append(pose)
         names.append(name)
-        xys.append(xy)
-        point3D_ids.append(pids)
-    _check_declared(path, lines, len(ids), "image")
+        counts.append(values // 3)
+    _check_declared(path, len(ids), "image")
     offsets = np.zeros(len(ids) + 1, np.int64)
-    np.cumsum([len(p) for p in point3D_ids], out=offsets[1:])
+    np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
+    xy = spilled((int(offsets[-1]), 2), np.float32)
+    point3D_ids = spilled(int(offsets[-1]), np.int64)
+    k = 0
+    for _, _, points_lineno, points_line in _image_records(path):
+        if k == len(ids) or len(points_line.split()) != 3 * counts[k]:
+            raise InputError(path, "changed while it was being read")
+        try:
+            lo, hi = offsets[k], offsets[k + 1]
+            xy[lo:hi], point3D_ids[lo:hi] = _points2D_fields(points_line)
+        except (ValueError, OverflowError) as e:
+            raise InputError(path, f"line {points_lineno}: {e}") from None
+        release(xy[lo:hi])
+        release(point3D_ids[lo:hi])
+        k += 1
+    if k != len(ids):
+        raise InputError(path, "changed while it was being read")
     pose_array = np.asarray(poses, np.float64).reshape(-1, 7)
     id_array = np.asarray(ids, np.int64).reshape(-1, 2)
     return ImageArrays(
@@ -508,8 +606,8 @@ def read_images_txt(path: Path) -> ImageArrays:
         translations=pose_array[:, 4:],
         names=names,
         points2D_offsets=offsets,
-        points2D_xy=np.concatenate(xys) if xys else np.zeros((0, 2), np.float32),
-        points2D_point3D_ids=np.concatenate(point3D_ids) if xys else np.zeros(0, np.int64),
+        points2D_xy=frozen(xy),
+        points2D_point3D_ids=frozen(point3D_ids),
     )
 
 

@@ -18,6 +18,7 @@ import pytest
 from click.testing import CliRunner
 from conftest import make_map, tree_hash
 
+from sfmaudit import colmap_io
 from sfmaudit.cli import main
 from sfmaudit.colmap_io import ImageArrays, read_images_bin, read_images_txt, read_model
 from sfmaudit.errors import InputError, shorten
@@ -121,7 +122,9 @@ def test_readers_agree_with_pycolmap(base):
     assert {str(c) for c in sfm.cameras.values()} == {str(c) for c in rec.cameras.values()}
 
 
-def test_text_and_binary_models_read_the_same(tmp_path):
+@pytest.mark.parametrize("batch", [7, 1 << 15])  # points3D.txt lines parsed at once
+def test_text_and_binary_models_read_the_same(tmp_path, monkeypatch, batch):
+    monkeypatch.setattr(colmap_io, "_TEXT_BATCH", batch)
     binary = read_model(make_map(tmp_path / "b", database=False) / "sparse/0", "bin")
     text = read_model(make_map(tmp_path / "t", database=False, fmt="txt") / "sparse/0", "txt")
     assert {str(c) for c in binary.cameras.values()} == {str(c) for c in text.cameras.values()}
@@ -130,6 +133,14 @@ def test_text_and_binary_models_read_the_same(tmp_path):
     np.testing.assert_allclose(binary.images.quaternions, text.images.quaternions, atol=1e-12)
     np.testing.assert_allclose(binary.images.points2D_xy, text.images.points2D_xy, atol=1e-3)
     assert binary.images.names == text.images.names
+    points = [
+        colmap_io.read_points3D(tmp_path / d / "sparse/0", f)
+        for d, f in [("b", "bin"), ("t", "txt")]
+    ]
+    assert len(points[0].point3D_ids) > 3 * batch or batch > 1000  # several batches
+    for field in ("point3D_ids", "rgb", "track_offsets", "track_image_ids", "track_point2D_idxs"):
+        assert np.array_equal(getattr(points[0], field), getattr(points[1], field)), field
+    np.testing.assert_allclose(points[0].xyz, points[1].xyz, rtol=1e-9)
 
 
 def test_info_reports_the_new_facts(root):
@@ -421,6 +432,29 @@ def test_text_models_name_the_bad_line(tmp_path):
     assert "no POINTS2D line" in _assert_one_line_error(_info(root), "images.txt")
     images.write_bytes(b"".join(lines[:-1]) + lines[-1][:-9] + b"\n")
     assert "not (X, Y, POINT3D_ID) triples" in _assert_one_line_error(_info(root), "images.txt")
+
+
+def test_a_bad_points3D_line_is_named_in_any_batch(tmp_path, monkeypatch):
+    monkeypatch.setattr(colmap_io, "_TEXT_BATCH", 5)
+    path = _text_map(tmp_path) / "sparse/0/points3D.txt"
+    lines = path.read_bytes().splitlines(keepends=True)
+    first = next(i for i, line in enumerate(lines) if not line.startswith(b"#"))
+    n = len(lines) - first
+    assert n > 12
+    k = first + 11  # in the third batch
+    fields = lines[k].split()
+    for bad, problem in [
+        (fields[:7], "wrong number of fields"),
+        ([fields[0], b"x", *fields[2:]], "could not convert"),
+        ([b"9" * 30, *fields[1:]], "out of range"),
+    ]:
+        path.write_bytes(b"".join([*lines[:k], b" ".join(bad) + b"\n", *lines[k + 1 :]]))
+        with pytest.raises(InputError, match=f"line {k + 1}: .*{problem}"):
+            colmap_io.read_points3D_txt(path)
+    # Runs of spaces and Windows line ends parse as COLMAP's own output does.
+    spaced = [line.replace(b" ", b"  ").replace(b"\n", b"\r\n") for line in lines]
+    path.write_bytes(b"".join(spaced))
+    assert len(colmap_io.read_points3D_txt(path).point3D_ids) == n
 
 
 def test_text_models_mark_bad_names_and_cameras(tmp_path):
