@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +84,7 @@ class Variant:
         """Which points it holds: variants of one run subsample with one seed (nested sets)."""
         return self.spec.keep if self.spec else 1.0
 
-    @property
+    @cached_property  # a pass over every point: once per variant, not per camera
     def colour(self) -> np.ndarray | None:
         """The mean colour of its points: a no-information guess that only colour allows."""
         return mean_colour(self.sfm.rgb) if "C" in self.attack.attrs else None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -65,6 +66,16 @@ class Target:
         """Shape of the photo."""
         return self.image.shape
 
+    @cached_property
+    def mean_sq_c1(self) -> np.ndarray:
+        """uy² + C1 of SSIM's luminance denominator, the photo's share."""
+        return self.mean * self.mean + np.float32(_C1)
+
+    @cached_property
+    def var_c2(self) -> np.ndarray:
+        """σy² + C2 of SSIM's contrast denominator, the photo's share."""
+        return self.var + np.float32(_C2)
+
 
 def _crop_mean(ssim_map: np.ndarray) -> float:
     """Mean of an SSIM map without the window's radius at the border (as scikit-image)."""
@@ -82,31 +93,50 @@ def _finish(mae: float, mse: float, ssim: float) -> Scores:
     return Scores(mae=mae, ssim=ssim, psnr=psnr if mae > 0 else PSNR_CAP)
 
 
+def _errors(x: np.ndarray, target: Target) -> tuple[float, float]:
+    """Mean absolute and mean squared error of `x` against the photo."""
+    diff = x - target.image
+    mse = _mean(np.square(diff))
+    return _mean(np.abs(diff, out=diff)), mse
+
+
 def score(pred: np.ndarray, target: np.ndarray | Target) -> Scores:
     """Scores of an (H, W, 3) reconstruction in [0, 1] against the target in [0, 1]."""
     target = target if isinstance(target, Target) else Target.of(target)
     if pred.shape != target.shape:
         raise ValueError(f"shape mismatch: {pred.shape} vs {target.shape}")
     x = np.clip(pred, 0, 1, dtype=np.float32)
-    y = target.image
-    diff = x - y
     ux = _box(x)
-    vx = _COV_NORM * (_box(x * x) - ux * ux)
-    vxy = _COV_NORM * (_box(x * y) - ux * target.mean)
-    uy = target.mean
-    ssim_map = ((2 * ux * uy + _C1) * (2 * vxy + _C2)) / (
-        (ux * ux + uy * uy + _C1) * (vx + target.var + _C2)
-    )
-    return _finish(_mean(np.abs(diff)), _mean(diff * diff), _crop_mean(ssim_map))
+    uxx, uxy = _box(x * x), _box(x * target.image)
+    # SSIM = (2 ux uy + C1)(2 σxy + C2) / ((ux² + uy² + C1)(σx² + σy² + C2)), each factor
+    # built in place over the box filters' outputs: a 512² map is several passes fewer.
+    luminance = ux * target.mean
+    uxy -= luminance  # σxy / COV
+    uxy *= np.float32(2 * _COV_NORM)
+    uxy += np.float32(_C2)
+    luminance *= np.float32(2)
+    luminance += np.float32(_C1)
+    luminance *= uxy  # the numerator
+    ux *= ux
+    uxx -= ux  # σx² / COV
+    uxx *= np.float32(_COV_NORM)
+    uxx += target.var_c2
+    ux += target.mean_sq_c1
+    ux *= uxx  # the denominator
+    luminance /= ux
+    return _finish(*_errors(x, target), _crop_mean(luminance))
 
 
 def score_flat(colour: np.ndarray, target: Target) -> Scores:
     """Scores of a flat image of one RGB colour in [0, 1]: no variance, so no filtering."""
-    c = np.clip(np.asarray(colour, np.float64), 0, 1).reshape(1, 1, 3)
-    uy = target.mean
-    ssim_map = ((2 * c * uy + _C1) * _C2) / ((c * c + uy * uy + _C1) * (target.var + _C2))
-    diff = target.image - c
-    return _finish(_mean(np.abs(diff)), _mean(diff * diff), _crop_mean(ssim_map))
+    c = np.clip(np.asarray(colour, np.float64), 0, 1).astype(np.float32).reshape(1, 1, 3)
+    ssim_map = target.mean * (2 * c)
+    ssim_map += np.float32(_C1)
+    ssim_map *= np.float32(_C2)
+    den = target.mean_sq_c1 + c * c
+    den *= target.var_c2
+    ssim_map /= den
+    return _finish(*_errors(np.broadcast_to(c, target.shape), target), _crop_mean(ssim_map))
 
 
 def read_bgr(path: Path) -> np.ndarray:
