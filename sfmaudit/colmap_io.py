@@ -565,15 +565,15 @@ def read_images_txt(path: Path) -> ImageArrays:
     for lineno, line, points_lineno, points_line in _image_records(path):
         try:
             image_ids, pose, name = _image_fields(line)
-            values = len(points_line.split())
-            if values % 3:
-                raise InputError(
-                    path,
-                    f"line {points_lineno}: POINTS2D holds {values} values, not "
-                    "(X, Y, POINT3D_ID) triples",
-                )
         except (ValueError, OverflowError) as e:
             raise InputError(path, f"line {lineno}: {e}") from None
+        values = len(points_line.split())
+        if values % 3:
+            raise InputError(
+                path,
+                f"line {points_lineno}: POINTS2D holds {values} values, not (X, Y, POINT3D_ID) "
+                "triples",
+            )
         ids.append(image_ids)
         poses.append(pose)
         names.append(name)
@@ -585,13 +585,14 @@ def read_images_txt(path: Path) -> ImageArrays:
     point3D_ids = spilled(int(offsets[-1]), np.int64)
     k = 0
     for _, _, points_lineno, points_line in _image_records(path):
-        if k == len(ids) or len(points_line.split()) != 3 * counts[k]:
-            raise InputError(path, "changed while it was being read")
         try:
-            lo, hi = offsets[k], offsets[k + 1]
-            xy[lo:hi], point3D_ids[lo:hi] = _points2D_fields(points_line)
+            positions, pids = _points2D_fields(points_line)
         except (ValueError, OverflowError) as e:
             raise InputError(path, f"line {points_lineno}: {e}") from None
+        if k == len(ids) or len(pids) != counts[k]:
+            raise InputError(path, "changed while it was being read")
+        lo, hi = offsets[k], offsets[k + 1]
+        xy[lo:hi], point3D_ids[lo:hi] = positions, pids
         release(xy[lo:hi])
         release(point3D_ids[lo:hi])
         k += 1
