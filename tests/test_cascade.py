@@ -256,6 +256,22 @@ def test_model_with_wrong_channel_count_is_refused(tmp_path, models):
         )
 
 
+@pytest.mark.parametrize(
+    "claimed, problem", [("z", "want features, descriptors, pixels"), ("zDC", "channels")]
+)
+def test_a_graph_reading_descriptors_apart_must_suit_its_variant(tmp_path, claimed, problem):
+    raw = json.loads((REPO / "models" / "manifest.json").read_text())
+    entry = next(m for m in raw["models"] if m["net"] == "coarse" and m["variant"] == "zD")
+    assert "descriptors" in entry["inputs"]  # the shipped lean graph: z, descriptors, pixels
+    (tmp_path / entry["file"]).write_bytes((REPO / "models" / entry["file"]).read_bytes())
+    raw["models"] = [entry | {"variant": claimed}]
+    (tmp_path / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(InputError, match=problem):
+        load_cascade(
+            load_manifest(tmp_path), tuple(claimed), SessionCache(1), visib=False, refine=False
+        )
+
+
 # ---------------------------------------------------------------- variant choice
 
 

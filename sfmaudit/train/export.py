@@ -84,7 +84,7 @@ def example_input(attrs: tuple[str, ...], h: int, w: int, seed: int = 0) -> np.n
 
 def _any_channels(module: nn.Module) -> bool:
     """Whether `module` reads depth from an input of any channel count (FromDepth's contract)."""
-    return isinstance(module, FromDepth) or (isinstance(module, Lean) and module.read == ("z",))
+    return isinstance(module, FromDepth) or (isinstance(module, Lean) and module.any_channels)
 
 
 def lean_or_exported(model: InversionNet, attrs: tuple[str, ...], from_depth: bool = False):

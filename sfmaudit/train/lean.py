@@ -234,6 +234,7 @@ class Lean(nn.Module):
             raise ValueError("Lean takes a shared net with fills")
         self.model, self.attrs = model, tuple(attrs)
         self.has_d, self.has_c = "D" in self.attrs, "C" in self.attrs
+        self.any_channels = tuple(read) == ("z",)  # FromDepth's contract: channel 0 of any
         self.read = tuple(a for a in (tuple(read) or self.attrs) if a != "D")
         blocks = self._blocks()
         unet = model.unet
