@@ -60,6 +60,62 @@ class PointArrays:
     track_point2D_idxs: np.ndarray  # (E,) int64
 
 
+class _PointSink:
+    """Spilled arrays for `n` points and up to `e_max` track elements, filled in order, batch
+    by batch, each batch's pages released once written (the binary and the text reader)."""
+
+    def __init__(self, n: int, e_max: int):
+        self.n, self.e_max, self.i, self.e = n, e_max, 0, 0
+        self.ids, self.xyz = spilled(n, np.int64), spilled((n, 3), np.float64)
+        self.rgb, self.error = spilled((n, 3), np.uint8), spilled(n, np.float64)
+        self.offsets = spilled(n + 1, np.int64)
+        self.image_ids, self.point2D_idxs = spilled(e_max, np.int64), spilled(e_max, np.int64)
+
+    def fits(self, k: int, m: int) -> bool:
+        """Whether k more points with m more track elements fit."""
+        return self.i + k <= self.n and self.e + m <= self.e_max
+
+    def put(self, ids, xyz, rgb, error, lengths: np.ndarray, elements: np.ndarray) -> None:
+        """The next k points (lengths: their track lengths) and their (m, 2) track elements."""
+        i, e, k, m = self.i, self.e, len(lengths), len(elements)
+        self.ids[i : i + k], self.xyz[i : i + k] = ids, xyz
+        self.rgb[i : i + k], self.error[i : i + k] = rgb, error
+        np.cumsum(lengths, out=self.offsets[i + 1 : i + k + 1])
+        self.offsets[i + 1 : i + k + 1] += e
+        self.image_ids[e : e + m], self.point2D_idxs[e : e + m] = elements[:, 0], elements[:, 1]
+        for a in (self.ids, self.xyz, self.rgb, self.error, self.offsets):
+            release(a[i : i + k + 1])
+        for a in (self.image_ids, self.point2D_idxs):
+            release(a[e : e + m])
+        self.i, self.e = i + k, e + m
+
+    def arrays(self) -> PointArrays:
+        """The points put so far, read-only."""
+        return PointArrays(
+            point3D_ids=frozen(self.ids),
+            xyz=frozen(self.xyz),
+            rgb=frozen(self.rgb),
+            error=frozen(self.error),
+            track_offsets=frozen(self.offsets),
+            track_image_ids=frozen(self.image_ids[: self.e]),
+            track_point2D_idxs=frozen(self.point2D_idxs[: self.e]),
+        )
+
+
+def _keypoint_arrays(counts: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets (CSR) of images with `counts` points2D, and spilled xy and point3D_id arrays."""
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
+    return offsets, spilled((int(offsets[-1]), 2), np.float32), spilled(int(offsets[-1]), np.int64)
+
+
+def _put_keypoints(xy: np.ndarray, ids: np.ndarray, lo: int, hi: int, rows_xy, rows_ids) -> None:
+    """One image's points2D into rows lo:hi, their pages released once written."""
+    xy[lo:hi], ids[lo:hi] = rows_xy, rows_ids
+    release(xy[lo:hi])
+    release(ids[lo:hi])
+
+
 @dataclass(frozen=True)
 class ImageArrays:
     """images as arrays; observations in CSR form (points2D of image k: offsets[k:k+2])."""
@@ -167,47 +223,30 @@ def read_points3D_bin(path: Path) -> PointArrays:
     with _open(path) as f:
         size = os.fstat(f.fileno()).st_size
         n = _count(f.read(8), path, "point", _POINT_HEAD, size)
-        track_bytes = size - 8 - _POINT_HEAD * n
-        e_max = track_bytes // 8
-        ids, xyz = spilled(n, np.int64), spilled((n, 3), np.float64)
-        rgb, error = spilled((n, 3), np.uint8), spilled(n, np.float64)
-        offsets = spilled(n + 1, np.int64)
-        image_ids, point2D_idxs = spilled(e_max, np.int64), spilled(e_max, np.int64)
-        i, e, base, data = 0, 0, 8, b""
-        while i < n:
-            lengths, used = _walk_points(data, base, size, path, i, n)
+        sink = _PointSink(n, (size - 8 - _POINT_HEAD * n) // 8)
+        base, data = 8, b""
+        while sink.i < n:
+            lengths, used = _walk_points(data, base, size, path, sink.i, n)
             if not lengths:  # the next record is longer than what is buffered: read on
                 need = _POINT_HEAD + 8 * _next_length(data)
                 data += f.read(max(_CHUNK_BYTES, need - len(data)))
                 continue
             lens = np.asarray(lengths, np.int64)
             head, elements = _parse_points(data, used, lens)
-            k, m = len(lens), len(elements)
-            ids[i : i + k] = head[:, 0:8].copy().view("<u8").ravel()
-            xyz[i : i + k] = head[:, 8:32].copy().view("<f8").reshape(k, 3)
-            rgb[i : i + k] = head[:, 32:35]
-            error[i : i + k] = head[:, 35:43].copy().view("<f8").ravel()
-            np.cumsum(lens, out=offsets[i + 1 : i + k + 1])
-            offsets[i + 1 : i + k + 1] += e
-            image_ids[e : e + m] = elements[:, 0]
-            point2D_idxs[e : e + m] = elements[:, 1]
-            for a in (ids, xyz, rgb, error, offsets):
-                release(a[i : i + k + 1])
-            for a in (image_ids, point2D_idxs):
-                release(a[e : e + m])
-            i, e, base, data = i + k, e + m, base + used, data[used:]
-            if i < n and len(data) < _CHUNK_BYTES:
+            k = len(lens)
+            sink.put(
+                head[:, 0:8].copy().view("<u8").ravel(),
+                head[:, 8:32].copy().view("<f8").reshape(k, 3),
+                head[:, 32:35],
+                head[:, 35:43].copy().view("<f8").ravel(),
+                lens,
+                elements,
+            )
+            base, data = base + used, data[used:]
+            if sink.i < n and len(data) < _CHUNK_BYTES:
                 data += f.read(_CHUNK_BYTES)
         _end(path, base, size, "point")
-    return PointArrays(
-        point3D_ids=frozen(ids),
-        xyz=frozen(xyz),
-        rgb=frozen(rgb),
-        error=frozen(error),
-        track_offsets=frozen(offsets),
-        track_image_ids=frozen(image_ids[:e]),
-        track_point2D_idxs=frozen(point2D_idxs[:e]),
-    )
+    return sink.arrays()
 
 
 def _next_length(data: bytes) -> int:
@@ -216,6 +255,7 @@ def _next_length(data: bytes) -> int:
 
 
 _INT64 = 1 << 63
+_CHANGED = "changed while it was being read"  # between a text reader's two passes
 _TEXT_BATCH = 1 << 15  # points3D.txt lines parsed at once
 
 
@@ -284,37 +324,15 @@ def read_points3D_txt(path: Path) -> PointArrays:
         if fields < 8 or (fields - 8) % 2:
             raise InputError(path, f"line {lineno}: wrong number of fields")
         n, e_max = n + 1, e_max + (fields - 8) // 2
-    ids, xyz = spilled(n, np.int64), spilled((n, 3), np.float64)
-    rgb, error = spilled((n, 3), np.uint8), spilled(n, np.float64)
-    offsets = spilled(n + 1, np.int64)
-    image_ids, point2D_idxs = spilled(e_max, np.int64), spilled(e_max, np.int64)
-    i = e = 0
+    sink = _PointSink(n, e_max)
     for batch in _batches(path):
-        got = _point_lines(path, batch)
-        k, m = len(got[0]), len(got[5])
-        if i + k > n or e + m > e_max:
-            raise InputError(path, "changed while it was being read")
-        ids[i : i + k], xyz[i : i + k], error[i : i + k] = got[0], got[1], got[3]
-        rgb[i : i + k] = np.clip(got[2], 0, 255)
-        np.cumsum(got[4], out=offsets[i + 1 : i + k + 1])
-        offsets[i + 1 : i + k + 1] += e
-        image_ids[e : e + m], point2D_idxs[e : e + m] = got[5][:, 0], got[5][:, 1]
-        for a in (ids, xyz, rgb, error, offsets):
-            release(a[i : i + k + 1])
-        for a in (image_ids, point2D_idxs):
-            release(a[e : e + m])
-        i, e = i + k, e + m
-    if (i, e) != (n, e_max):
-        raise InputError(path, "changed while it was being read")
-    return PointArrays(
-        point3D_ids=frozen(ids),
-        xyz=frozen(xyz),
-        rgb=frozen(rgb),
-        error=frozen(error),
-        track_offsets=frozen(offsets),
-        track_image_ids=frozen(image_ids),
-        track_point2D_idxs=frozen(point2D_idxs),
-    )
+        ids, xyz, rgb, error, lengths, elements = _point_lines(path, batch)
+        if not sink.fits(len(lengths), len(elements)):
+            raise InputError(path, _CHANGED)
+        sink.put(ids, xyz, np.clip(rgb, 0, 255), error, lengths, elements)
+    if (sink.i, sink.e) != (n, e_max):
+        raise InputError(path, _CHANGED)
+    return sink.arrays()
 
 
 def read_points3D(model_dir: Path, fmt: str) -> PointArrays:
@@ -426,18 +444,12 @@ def read_images_bin(path: Path) -> ImageArrays:
         size = os.fstat(f.fileno()).st_size
         n = _count(f.read(8), path, "image", _IMAGE_MIN, size)
         heads, names, at, counts = _walk_images(f, path, n, size)
-        offsets = np.zeros(n + 1, np.int64)
-        np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
-        xy = spilled((int(offsets[-1]), 2), np.float32)
-        point3D_ids = spilled(int(offsets[-1]), np.int64)
+        offsets, xy, point3D_ids = _keypoint_arrays(counts)
         for k, (start, count) in enumerate(zip(at, counts, strict=True)):
-            lo, hi = offsets[k], offsets[k + 1]
             f.seek(start)
             rows = np.frombuffer(f.read(_POINT2D * count), "<f8").reshape(count, 3)
-            xy[lo:hi] = rows[:, :2]
-            point3D_ids[lo:hi] = rows.view("<i8")[:, 2]
-            release(xy[lo:hi])
-            release(point3D_ids[lo:hi])
+            lo, hi = offsets[k], offsets[k + 1]
+            _put_keypoints(xy, point3D_ids, lo, hi, rows[:, :2], rows.view("<i8")[:, 2])
     head = np.frombuffer(b"".join(heads), np.uint8).reshape(n, _IMAGE_HEAD)
     poses = head[:, 4:60].copy().view("<f8")
     return ImageArrays(
@@ -579,10 +591,7 @@ def read_images_txt(path: Path) -> ImageArrays:
         names.append(name)
         counts.append(values // 3)
     _check_declared(path, len(ids), "image")
-    offsets = np.zeros(len(ids) + 1, np.int64)
-    np.cumsum(np.asarray(counts, np.int64), out=offsets[1:])
-    xy = spilled((int(offsets[-1]), 2), np.float32)
-    point3D_ids = spilled(int(offsets[-1]), np.int64)
+    offsets, xy, point3D_ids = _keypoint_arrays(counts)
     k = 0
     for _, _, points_lineno, points_line in _image_records(path):
         try:
@@ -590,14 +599,11 @@ def read_images_txt(path: Path) -> ImageArrays:
         except (ValueError, OverflowError) as e:
             raise InputError(path, f"line {points_lineno}: {e}") from None
         if k == len(ids) or len(pids) != counts[k]:
-            raise InputError(path, "changed while it was being read")
-        lo, hi = offsets[k], offsets[k + 1]
-        xy[lo:hi], point3D_ids[lo:hi] = positions, pids
-        release(xy[lo:hi])
-        release(point3D_ids[lo:hi])
+            raise InputError(path, _CHANGED)
+        _put_keypoints(xy, point3D_ids, offsets[k], offsets[k + 1], positions, pids)
         k += 1
     if k != len(ids):
-        raise InputError(path, "changed while it was being read")
+        raise InputError(path, _CHANGED)
     pose_array = np.asarray(poses, np.float64).reshape(-1, 7)
     id_array = np.asarray(ids, np.int64).reshape(-1, 2)
     return ImageArrays(

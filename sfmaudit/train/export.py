@@ -1,9 +1,10 @@
 """ONNX export of trained nets into models/, with manifest.json and an onnxruntime parity check.
 
-The graph takes exactly `FeatureMap.channels(attrs)[None]` (plus "coarse" for RefineNet); depth
+The graph takes `FeatureMap.channels(attrs)[None]` (plus "coarse" for RefineNet); depth
 normalisation and, for a shared net, the layout expansion and presence flags are inside it. A
 shared net with fills is exported through `lean.Lean` (the same function, without the work of
-its absent inputs); parity is always checked against the trained net's own forward.
+its absent inputs; with D, the descriptors come apart as `cascade.split_descriptors` lays them
+out); parity is always checked against the trained net's own forward.
 """
 
 from __future__ import annotations
@@ -110,8 +111,8 @@ def export_onnx(module: nn.Module, path: Path, net: str) -> str:
     coarse = np.zeros((1, 3, SIZE_MULTIPLE, SIZE_MULTIPLE), np.float32)
     feeds = graph_feeds(names, x, attrs, coarse)
     args = tuple(torch.from_numpy(feeds[n]) for n in names)
-    axes = {n: {2: "H", 3: "W"} for n in names if n in ("features", "coarse")}
-    axes |= {"out": {2: "H", 3: "W"}} | {n: {0: "N"} for n in ("descriptors", "pixels")}
+    axes = {n: {0: "N"} if n in ("descriptors", "pixels") else {2: "H", 3: "W"} for n in names}
+    axes["out"] = {2: "H", 3: "W"}
     if _any_channels(module):
         axes["features"][1] = "C"
     with warnings.catch_warnings():
@@ -127,7 +128,7 @@ def export_onnx(module: nn.Module, path: Path, net: str) -> str:
             do_constant_folding=not isinstance(module, Lean),
             input_names=names,
             output_names=["out"],
-            dynamic_axes={k: v for k, v in axes.items() if k in [*names, "out"]},
+            dynamic_axes=axes,
         )
     return "lean" if isinstance(module, Lean) else "full"
 
