@@ -31,7 +31,8 @@ from .keypoints import ArrayKeypoints
 from .plan import Gate, ScanOptions, ScanPlan, open_decoder, variant
 from .reid import ReidNet
 from .reidentify import Gallery
-from .scan import THUMB, CameraResult, scan_one_view
+from .results import CameraResult
+from .scan import THUMB, scan_one_view
 from .sfmmap import SfmMap
 from .strip import StripSpec
 from .viewpoints import View

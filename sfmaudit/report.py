@@ -27,7 +27,7 @@ from .errors import InputError
 from .gate import METRICS, Aggregate, Threshold, aggregate, finite, judge
 from .leak import CI_LEVEL, better_reid, raise_to
 from .plan import ScanPlan, Variant
-from .scan import CameraResult
+from .results import CameraResult
 from .sfmmap import map_facts
 from .strip import StripSpec
 from .viewpoints import View

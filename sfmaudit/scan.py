@@ -8,19 +8,16 @@ from __future__ import annotations
 import multiprocessing
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from .attack import Attack
 from .errors import InputError
-from .gate import Threshold, camera_failures, finite
 from .interpolate import interpolate_colours
 from .leak import (
     GREY,
     Candidate,
-    Leak,
     Reference,
     best_leak,
     reference_candidates,
@@ -30,6 +27,7 @@ from .patches import PatchAttack, paste
 from .plan import ScanPlan
 from .reidentify import identify
 from .render import Crop, FeatureMap, render
+from .results import CameraResult, reid_metrics  # noqa: F401 (reid_metrics: re-exported)
 from .scores import Scores, Target, load_photo, score
 from .sfmmap import SfmMap
 from .viewpoints import View
@@ -38,80 +36,6 @@ from .visibility import visib_sparse
 THUMB = 192
 _ERROR_SCALE = 0.5  # absolute RGB error mapped to the top of the error colormap
 _OCCLUDED = np.array([255, 0, 255], np.uint8)  # magenta: dropped as occluded
-
-
-@dataclass
-class CameraResult:
-    """What the attack recovered at one viewpoint, and how close it came to the photo."""
-
-    view: View
-    points: int  # points in the window after the z-buffer
-    kept: int  # of those, left after the visibility step
-    scores: Scores | None  # of the reported reconstruction (the best attack by SSIM)
-    note: str | None  # why unscored
-    timings: dict[str, float]
-    thumbs: dict[str, np.ndarray] = field(default_factory=dict)  # RGB u8, THUMB px long side
-    attack_used: str = "interpolation"  # which attack produced the reported reconstruction
-    candidates: list[Candidate] = field(default_factory=list)  # every scored guess
-    reference: Reference | None = None
-    leak: Leak | None = None
-    reid: dict | None = None  # rank of the true photo among the map's photos
-    image: np.ndarray | None = None  # the reported reconstruction, until it is re-identified
-
-    def metrics(self) -> dict[str, float] | None:
-        """The values the gate reads at this camera (None when unscored)."""
-        if self.scores is None:
-            return None
-        out = self.scores.to_dict()
-        if self.leak is not None:
-            out |= {"leak": self.leak.ssim, "leak_mae": self.leak.mae}
-        if self.reid is not None:
-            out |= reid_metrics(self.reid)
-        return out
-
-    def to_dict(self, thresholds: tuple[Threshold, ...]) -> dict:
-        """JSON-ready record (thumbnail paths are added by the report)."""
-        leak = None if self.leak is None else {**self.leak.to_dict(), **(self.reid or {})}
-        return {
-            **self.view.describe(),
-            "scored": self.scores is not None,
-            "attack_used": self.attack_used,
-            "setting": "release" if self.attack_used == "patches" else "paper",
-            "note": self.note,
-            "points": self.points,
-            "visible_points": self.kept,
-            "scores": _scores_dict(self.scores),
-            "reference": None if self.reference is None else _finite(self.reference.to_dict()),
-            "leak": None if leak is None else _finite(leak),
-            "candidates": [
-                {"name": c.name, "kind": c.kind, **_scores_dict(c.scores)} for c in self.candidates
-            ],
-            "gate_failures": camera_failures(self.metrics(), thresholds),
-            "timing_s": {k: round(v, 6) for k, v in self.timings.items()},
-        }
-
-
-def reid_metrics(reid: dict) -> dict[str, float]:
-    """Gate values of one camera's re-identification: hits, and the top-1 hit above chance.
-
-    `reid` is the hit rescaled like the leak score: 1 when re-identified, -c/(1-c) when not
-    (c: this camera's chance), so its mean over cameras is 0 at chance and 1 when every
-    reconstruction finds its photo first.
-    """
-    chance = reid["chance_top1"]
-    hit = float(reid["hit_top1"])
-    lift = (hit - chance) / (1 - chance) if chance < 1 else 0.0
-    return {"reid": lift, "reid_top1": hit, "reid_top5": float(reid["hit_top5"])}
-
-
-def _scores_dict(scores: Scores | None) -> dict | None:
-    """Scores as JSON (an infinite PSNR becomes null)."""
-    return None if scores is None else {k: finite(v) for k, v in scores.to_dict().items()}
-
-
-def _finite(record: dict) -> dict:
-    """A flat dict with non-finite floats as null."""
-    return {k: finite(v) if isinstance(v, float) else v for k, v in record.items()}
 
 
 def load_view_photo(view: View, size: int) -> tuple[np.ndarray | None, str | None, float]:

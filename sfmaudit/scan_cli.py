@@ -15,7 +15,8 @@ from .cluster import RayScan
 from .gate import DEFAULT_FAIL_ON
 from .plan import Gate, ScanOptions, ScanPlan, build_plan
 from .report import ReportFolder, summarise, write_report, write_thumbs
-from .scan import CameraResult, iter_scan
+from .results import CameraResult
+from .scan import iter_scan
 from .sfmmap import SfmMap, load_map
 from .source import MapSource, open_source
 from .strip import StripSpec, release_size

@@ -11,7 +11,7 @@ from conftest import make_map
 from test_summary_golden import _stable
 
 from sfmaudit.cli import main
-from sfmaudit.scan import reid_metrics
+from sfmaudit.results import reid_metrics
 from sfmaudit.viewpoints import farthest_point_sample, spread_order
 
 

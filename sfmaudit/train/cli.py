@@ -388,6 +388,27 @@ def decoder(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
     fit_decoder(paths(train_sets), paths(val_sets), run_dir, DecoderConfig(**o))
 
 
+@train.command()
+@click.argument("run_dir", type=DIR)
+@click.option("--train", "train_sets", required=True, help="Comma-separated keypoint .npz sets.")
+@click.option("--val", "val_sets", required=True, help="Comma-separated held-out .npz sets.")
+@click.option("--steps", default=6000, show_default=True, help="Total steps (resumes).")
+@click.option("--batch", default=256, show_default=True)
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--threads", default=1, show_default=True)
+def orient(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
+    """Train the keypoint-geometry head (orientation and scale from the neighbourhood)."""
+    from .orient import OrientConfig, fit_orient
+
+    paths = lambda text: [Path(p) for p in _names(text)]  # noqa: E731
+    for p in paths(train_sets) + paths(val_sets):
+        if not p.is_file():
+            raise InputError(p, "no such keypoint set (run `sfmaudit train keypoints`)")
+    best = fit_orient(paths(train_sets), paths(val_sets), run_dir, OrientConfig(**o))
+    click.echo(json.dumps(best))
+
+
 @train.command(name="export-decoder")
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--out", type=DIR, default=Path("models"), show_default=True)

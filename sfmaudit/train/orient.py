@@ -1,0 +1,291 @@
+"""Keypoint geometry from context: each keypoint's orientation and scale from its neighbourhood.
+
+The paper's setting ships one descriptor per point and no keypoint shape, so the release
+attack's decoded patches cannot be pasted: their rotation and size are unknown. Both are
+recoverable from context. A SIFT descriptor is computed in its keypoint's own frame, so how the
+neighbours' descriptors sit around it (their offsets in the image) fixes the frame's rotation.
+
+`OrientNet` scores each of `BINS` candidate rotations by how the neighbours' offsets, turned
+into that candidate frame, fit the descriptors (rotation-equivariant by construction: the
+same weights serve every candidate), plus a descriptor-only prior (photos are mostly upright).
+Scale is regressed as log(scale / neighbourhood radius): the radius makes it scale-free.
+Training samples neighbourhoods from random subsets of each photo's keypoints, because a map's
+observed keypoints are sparser than a photo's full SIFT set.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+BINS = 36
+NEIGHBOURS = 16
+HARMONICS = 8
+
+
+def root_sift(descriptors: torch.Tensor) -> torch.Tensor:
+    """uint8-valued SIFT (N..., 128) -> RootSIFT, unit length."""
+    d = descriptors.float().clamp_min(0)
+    return torch.sqrt(d / d.sum(-1, keepdim=True).clamp_min(1.0))
+
+
+class OrientNet(nn.Module):
+    """(descriptor, neighbours' descriptors and offsets) -> rotation logits (BINS) and log-scale.
+
+    Each neighbour sends a message: H channels, each a Fourier series (HARMONICS terms) in the
+    angle of its offset seen from a candidate frame, its coefficients an MLP of both
+    descriptors and the distance. Summed over neighbours and read at every candidate rotation,
+    then an MLP per rotation scores it: the same weights serve every candidate, so turning the
+    image by a bin turns the scores by a bin, and the sums cost nothing per candidate.
+    """
+
+    def __init__(self, embed: int = 64, hidden: int = 128, harmonics: int = HARMONICS):
+        super().__init__()
+        self.harmonics, self.hidden = harmonics, hidden
+        self.embed = nn.Sequential(nn.Linear(128, 256), nn.GELU(), nn.Linear(256, embed))
+        self.message = nn.Sequential(
+            nn.Linear(2 * embed + 2, 256),
+            nn.GELU(),
+            nn.Linear(256, 256),
+            nn.GELU(),
+            nn.Linear(256, hidden * 2 * harmonics),
+        )
+        self.head = nn.Sequential(
+            nn.Linear(hidden + embed, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, 1),
+        )
+        self.prior = nn.Sequential(nn.Linear(embed, hidden), nn.GELU(), nn.Linear(hidden, BINS))
+        self.scale = nn.Sequential(
+            nn.Linear(hidden + embed, hidden), nn.GELU(), nn.Linear(hidden, 1)
+        )
+        theta = torch.arange(BINS) * (2 * math.pi / BINS)
+        m = torch.arange(1, harmonics + 1)
+        basis = torch.cat([torch.cos(m[:, None] * theta), torch.sin(m[:, None] * theta)])
+        self.register_buffer("basis", basis.float(), persistent=False)  # (2M, BINS)
+
+    def forward(
+        self, centre: torch.Tensor, neighbours: torch.Tensor, offsets: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """centre (B, 128), neighbours (B, K, 128), offsets (B, K, 2) over the radius."""
+        b, k = neighbours.shape[:2]
+        e_c = self.embed(root_sift(centre))  # (B, E)
+        e_n = self.embed(root_sift(neighbours))  # (B, K, E)
+        radius = offsets.norm(dim=-1).clamp_min(1e-6)
+        rank = torch.linspace(0, 1, k, device=offsets.device).expand_as(radius)
+        invariant = torch.cat(
+            [e_c[:, None].expand_as(e_n), e_n, radius.log()[..., None], rank[..., None]], -1
+        )
+        coef = self.message(invariant).float().reshape(b, k, self.hidden, 2, self.harmonics)
+        # Image y points down; COLMAP's angle turns x towards y, so atan2(y, x) is that angle.
+        phi = torch.atan2(offsets[..., 1], offsets[..., 0]).float()  # (B, K)
+        m = torch.arange(1, self.harmonics + 1, device=offsets.device)
+        cos, sin = torch.cos(phi[..., None] * m), torch.sin(phi[..., None] * m)  # (B, K, M)
+        a, c = coef[:, :, :, 0], coef[:, :, :, 1]  # (B, K, H, M): cos and sin coefficients
+        # sum_j a cos(m(phi - t)) + c sin(m(phi - t)), expanded in cos(mt) and sin(mt).
+        on_cos = torch.einsum("bkhm,bkm->bhm", a, cos) + torch.einsum("bkhm,bkm->bhm", c, sin)
+        on_sin = torch.einsum("bkhm,bkm->bhm", a, sin) - torch.einsum("bkhm,bkm->bhm", c, cos)
+        votes = torch.cat([on_cos, on_sin], -1) @ self.basis / k  # (B, H, BINS)
+        votes = votes.transpose(1, 2)  # (B, BINS, H)
+        per_bin = torch.cat([votes, e_c[:, None].expand(b, BINS, e_c.shape[-1])], -1)
+        logits = self.head(per_bin)[..., 0] + self.prior(e_c)
+        log_scale = self.scale(torch.cat([votes.mean(1), e_c], -1))[..., 0]
+        return logits.float(), log_scale.float()
+
+
+def decode_angle(logits: torch.Tensor) -> torch.Tensor:
+    """Angle in (-pi, pi] of the circular mean over the 3 bins around the argmax."""
+    probs = torch.softmax(logits.float(), -1)
+    top = probs.argmax(-1, keepdim=True)
+    near = (top + torch.arange(-1, 2, device=logits.device)) % BINS
+    w = probs.gather(-1, near)
+    angles = near.float() * (2 * math.pi / BINS)
+    return torch.atan2((w * torch.sin(angles)).sum(-1), (w * torch.cos(angles)).sum(-1))
+
+
+def soft_target(angle: torch.Tensor) -> torch.Tensor:
+    """(B, BINS) target splitting each angle between its two nearest bin centres."""
+    pos = (angle % (2 * math.pi)) / (2 * math.pi / BINS)
+    lo = pos.floor().long() % BINS
+    frac = pos - pos.floor()
+    target = torch.zeros(len(angle), BINS, device=angle.device)
+    target.scatter_(1, lo[:, None], (1 - frac)[:, None])
+    target.scatter_add_(1, ((lo + 1) % BINS)[:, None], frac[:, None])
+    return target
+
+
+def angular_error_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Absolute angular difference in degrees, in [0, 180]."""
+    d = np.abs((pred - true + np.pi) % (2 * np.pi) - np.pi)
+    return np.degrees(d)
+
+
+# ---------------------------------------------------------------- data
+
+
+@dataclass
+class Photos:
+    """Keypoints (x, y, scale, angle) and descriptors of many photos, with per-photo offsets."""
+
+    keypoints: np.ndarray  # (M, 4) float32
+    descriptors: np.ndarray  # (M, 128) uint8
+    ends: np.ndarray  # (P,) cumulative counts
+
+    @classmethod
+    def load(cls, paths: list[Path], min_count: int = NEIGHBOURS + 8) -> Photos:
+        """Every photo with enough keypoints from keypoint sets (`train keypoints`)."""
+        kps, descs, counts = [], [], []
+        for path in paths:
+            with np.load(path) as z:
+                ends = np.cumsum(z["counts"])
+                k, d = z["keypoints"], z["descriptors"]
+            for a, b in zip(ends - np.diff(ends, prepend=0), ends, strict=True):
+                if b - a >= min_count:
+                    kps.append(k[a:b])
+                    descs.append(d[a:b])
+                    counts.append(b - a)
+        return cls(np.concatenate(kps), np.concatenate(descs), np.cumsum(counts))
+
+    def __len__(self) -> int:
+        return len(self.ends)
+
+    def photo(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints and descriptors of photo i."""
+        a = 0 if i == 0 else int(self.ends[i - 1])
+        b = int(self.ends[i])
+        return self.keypoints[a:b], self.descriptors[a:b]
+
+
+def neighbourhoods(xy: np.ndarray, k: int = NEIGHBOURS) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (N, k) of each point's k nearest others, and offsets (N, k, 2) over the radius.
+
+    The radius is each point's median neighbour distance, so offsets are scale-free.
+    """
+    k = min(k, len(xy) - 1)
+    _, idx = cKDTree(xy).query(xy, k + 1)
+    idx = idx[:, 1:]
+    off = xy[idx] - xy[:, None]
+    radius = np.median(np.linalg.norm(off, axis=-1), axis=1).clip(1e-3)
+    return idx, (off / radius[:, None, None]).astype(np.float32), radius.astype(np.float32)
+
+
+def sample_batch(photos: Photos, rng: np.random.Generator, batch: int, per_photo: int = 32):
+    """A batch of neighbourhoods from random photos, each thinned to a random density."""
+    cs, ns, os_, angles, scales = [], [], [], [], []
+    while sum(len(c) for c in cs) < batch:
+        kp, desc = photos.photo(int(rng.integers(len(photos))))
+        keep = max(NEIGHBOURS + 4, int(len(kp) * rng.uniform(0.1, 1.0)))
+        sub = np.sort(rng.permutation(len(kp))[:keep])
+        kp, desc = kp[sub], desc[sub]
+        idx, off, radius = neighbourhoods(kp[:, :2].astype(np.float64))
+        pick = rng.permutation(len(kp))[:per_photo]
+        cs.append(desc[pick])
+        ns.append(desc[idx[pick]])
+        os_.append(off[pick])
+        angles.append(kp[pick, 3])
+        scales.append(np.log(kp[pick, 2] / radius[pick]))
+    cat = lambda xs: torch.from_numpy(np.concatenate(xs)[:batch])  # noqa: E731
+    return cat(cs), cat(ns), cat(os_), cat(angles).float(), cat(scales).float()
+
+
+def fixed_batches(photos: Photos, seed: int, batches: int, batch: int) -> list[tuple]:
+    """The same validation batches every time (seeded)."""
+    rng = np.random.default_rng(seed)
+    return [sample_batch(photos, rng, batch) for _ in range(batches)]
+
+
+# ---------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class OrientConfig:
+    """One training run of the orientation head."""
+
+    steps: int = 6000
+    batch: int = 256
+    lr: float = 1e-3
+    embed: int = 64
+    hidden: int = 128
+    seed: int = 0
+    threads: int = 1
+    scale_weight: float = 0.5
+    eval_every: int = 250
+
+
+def evaluate(net: OrientNet, batches: list[tuple]) -> dict[str, float]:
+    """Median angular error, share within 22.5 degrees, and scale error (log2 units)."""
+    errs, serr = [], []
+    net.eval()
+    with torch.no_grad():
+        for c, n, o, a, s in batches:
+            logits, log_scale = net(c, n, o)
+            errs.append(angular_error_deg(decode_angle(logits).numpy(), a.numpy()))
+            serr.append(np.abs(log_scale.float().numpy() - s.numpy()) / math.log(2))
+    net.train()
+    e, se = np.concatenate(errs), np.concatenate(serr)
+    return {
+        "median_deg": float(np.median(e)),
+        "within_22_5": float((e <= 22.5).mean()),
+        "within_10": float((e <= 10).mean()),
+        "scale_median_octaves": float(np.median(se)),
+    }
+
+
+def fit_orient(train: list[Path], val: list[Path], run_dir: Path, cfg: OrientConfig) -> dict:
+    """Train (resuming from run_dir/last.pt), checkpointing and logging as it goes."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    train_photos, val_photos = Photos.load(train), Photos.load(val)
+    val_batches = fixed_batches(val_photos, 12345, 16, 256)
+    net = OrientNet(cfg.embed, cfg.hidden)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    step, best = 0, None
+    last = run_dir / "last.pt"
+    if last.is_file():
+        state = torch.load(last, weights_only=False)
+        net.load_state_dict({k: v.float() for k, v in state["model"].items()})
+        if "optim" in state:
+            opt.load_state_dict(state["optim"])
+        step, best = state["step"], state.get("best")
+    rng = np.random.default_rng([cfg.seed, step])
+    log = (run_dir / "log.jsonl").open("a")
+    start = time.time()
+    while step < cfg.steps:
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step / cfg.steps, 1.0)))
+        for g in opt.param_groups:
+            g["lr"] = max(lr, cfg.lr * 0.02)
+        c, n, o, a, s = sample_batch(train_photos, rng, cfg.batch)
+        # fp32: bf16 autocast is ~10x slower than fp32 on CPUs without AMX (this EPYC).
+        logits, log_scale = net(c, n, o)
+        loss_a = -(soft_target(a) * torch.log_softmax(logits.float(), -1)).sum(-1).mean()
+        loss_s = (log_scale.float() - s).abs().mean()
+        loss = loss_a + cfg.scale_weight * loss_s
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            metrics = evaluate(net, val_batches)
+            record = {"step": step, "loss": float(loss), "s": round(time.time() - start, 1)}
+            log.write(json.dumps(record | metrics) + "\n")
+            log.flush()
+            state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
+            if best is None or metrics["median_deg"] < best["median_deg"]:
+                best = metrics | {"step": step}
+                torch.save({"model": net.state_dict(), "step": step}, run_dir / "best.pt")
+            state["best"] = best
+            state["config"] = asdict(cfg)
+            torch.save(state, run_dir / "tmp.pt")
+            (run_dir / "tmp.pt").replace(last)
+    return best or {}
