@@ -41,16 +41,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sfmaudit.attack import VISIB_THRESHOLD, Attack, make_attack  # noqa: E402
-from sfmaudit.cascade import (  # noqa: E402
-    Manifest,
-    SessionCache,
-    default_models_dir,
-    load_manifest,
-    variant_key,
-)
+from sfmaudit.cascade import variant_key  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.gate import aggregate, finite  # noqa: E402
 from sfmaudit.keypoints import ArrayKeypoints  # noqa: E402
+from sfmaudit.models import Manifest, SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.patches import PatchAttack, PatchDecoder, load_decoder_entry  # noqa: E402
 from sfmaudit.render import render  # noqa: E402
 from sfmaudit.scan import CameraResult, load_view_photo, scan_view  # noqa: E402
@@ -257,7 +252,7 @@ def quality_row(
         "keep": fraction,
         "measured": attack is not None and bool(results),
         "note": note,
-        "attack": attack.kind if attack else None,
+        "attack": attack.family if attack else None,
         "visibility": attack.visibility if attack else visibility,
         "nets": nets_used(attack),
         "cameras": len(results),

@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sfmaudit.attack import Attack, make_attack  # noqa: E402
-from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
+from sfmaudit.models import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.scan import load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import MapImage, SfmMap, load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
@@ -167,7 +167,7 @@ def time_map(
         fallback = Attack(sfm.attributes, "sparse")
         rng = np.random.default_rng(0)
         for label, attack in (("cascade", cascade), ("interpolation", fallback)):
-            if attack is None or attack.kind != label:
+            if attack is None or attack.family != label:
                 continue
             totals: dict[str, float] = {}
             for view in views:

@@ -11,13 +11,11 @@ results in view order, so the summary is the one `--jobs 1` writes, apart from t
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import socket
 import tempfile
-import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
@@ -25,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from .cascade import DEFAULT_MODELS, MANIFEST, SessionCache, default_models_dir
 from .errors import InputError
 from .keypoints import ArrayKeypoints
+from .models import DEFAULT_MODELS, MANIFEST, SessionCache, default_models_dir, sha256_file
 from .plan import Gate, ScanOptions, ScanPlan, open_decoder, variant
 from .reid import ReidNet
 from .reidentify import Gallery
@@ -53,7 +51,7 @@ class Models:
         """The models folder on this worker (shipped files are written under `scratch`)."""
         if self.files is None:
             manifest = DEFAULT_MODELS / MANIFEST
-            if not manifest.is_file() or _sha256(manifest.read_bytes()) != self.manifest_sha256:
+            if not manifest.is_file() or sha256_file(manifest) != self.manifest_sha256:
                 raise InputError(
                     manifest,
                     "this Ray worker's installed models differ from the driver's: install the "
@@ -80,11 +78,6 @@ class Payload:
     gallery_embeddings: np.ndarray | None
 
 
-def _sha256(data: bytes) -> str:
-    """Hex sha256 of `data`."""
-    return hashlib.sha256(data).hexdigest()
-
-
 def _models(plan: ScanPlan, options: ScanOptions) -> Models:
     """The installed package's models by reference, else the bytes of the files the plan uses."""
     folder = Path(options.models_dir or default_models_dir()).resolve()
@@ -93,17 +86,10 @@ def _models(plan: ScanPlan, options: ScanOptions) -> Models:
         return Models(None, {})  # no models: every worker falls back to interpolation too
     if folder == DEFAULT_MODELS.resolve():
         # Every node has the package installed, models included: ship a hash, not 70 MB.
-        return Models(_sha256(manifest.read_bytes()), None)
-    used = {
-        entry.path.name
-        for v in plan.variants
-        for attack in v.attacks
-        if attack.cascade is not None
-        for entry in attack.cascade.entries
-    }
+        return Models(sha256_file(manifest), None)
+    used = {path.name for v in plan.variants for a in v.attacks for path in a.model_files()}
     if plan.gallery is not None:
         used.add(plan.gallery.net.entry.path.name)
-    used |= {p.decoder.entry.path.name for v in plan.variants for p in v.patches}
     files = {name: (folder / name).read_bytes() for name in sorted(used)}
     return Models(None, {MANIFEST: manifest.read_bytes(), **files})
 
@@ -294,15 +280,11 @@ class RayScan:
                 raise InputError(e.cause.path, e.cause.problem) from None
             raise
 
-    def iter_scan(
-        self,
-        plan: ScanPlan,
-        thumb: int = THUMB,
-        progress: Callable[[str], None] | None = None,
-    ) -> Iterator[tuple[int, CameraResult]]:
-        """(variant index, result) for every view and variant, in view order, like iter_scan."""
-        ray, step = self.ray, progress or (lambda stage: None)
-        deadline = None if plan.time_budget is None else time.monotonic() + plan.time_budget
+    def view_results(
+        self, plan: ScanPlan, thumb: int = THUMB
+    ) -> Iterator[tuple[int, list[CameraResult]]]:
+        """(view index, its variants' results) in view order; queued tasks cancelled on close."""
+        ray = self.ray
         payload = (ray.put(make_payload(plan, self.options)),)  # shipped once, for every task
         task = ray.remote(num_cpus=1)(scan_task)
         indices = iter(range(len(plan.views)))
@@ -317,13 +299,7 @@ class RayScan:
             submit(self._cpus() * _IN_FLIGHT_PER_CPU)
             while pending:
                 index, ref = pending.popleft()
-                for i, result in enumerate(self._get(ref)):
-                    result.view = plan.views[index]
-                    for stage in ("render", "inference", "scoring"):
-                        step(stage)
-                    yield i, result
-                if deadline is not None and time.monotonic() > deadline:
-                    return  # the budget is spent: the views still queued are cancelled below
+                yield index, self._get(ref)
                 submit(1)
         finally:
             for _, ref in pending:

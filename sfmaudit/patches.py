@@ -13,18 +13,20 @@ with SIFT's Gaussian window; where none reaches, the base stays.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .cascade import file_and_sha, manifest_object, verified_session
 from .errors import InputError
 from .keypoints import PATCH, SUPPORT, CameraKeypoints, paste_pyramid, to_window
+from .models import file_and_sha, manifest_object, verified_session
 from .render import Crop
 
 DECODER_KEY = "decoder"
 BATCH = 8192
+GREY = 0.5  # the base where no cascade or colour is there to paste on
 PRIOR = 0.5  # weight of the base image, in units of one patch centre's weight (bench/decoder.py)
 
 
@@ -114,6 +116,10 @@ class PatchAttack:
     attrs: tuple[str, ...]
     decoder: PatchDecoder
     base: str | None
+    family: str = "patches"
+    kind: str = "attack"
+    setting: str = "release"
+    stage: str = "patches_s"
 
     @property
     def name(self) -> str:
@@ -125,16 +131,51 @@ class PatchAttack:
         """What decides its output at a view, given the keypoints."""
         return ("patches", self.attrs, self.base)
 
-    def reconstruct(self, base: np.ndarray, pasted: Pasted) -> np.ndarray:
-        """The release-setting reconstruction: `base` under the camera's pasted patches (the
-        same for every patch attack at a view: `paste` them once)."""
-        return blend(base, pasted)
+    def models(self) -> list[dict]:
+        """The descriptor decoder."""
+        return [self.decoder.entry.describe()]
 
-    def describe(self) -> dict:
-        """JSON-ready facts about the attack."""
-        return {
-            "attack": "patches",
-            "attrs": list(self.attrs),
-            "base": self.base,
-            "decoder": self.decoder.entry.describe(),
-        }
+    def model_files(self) -> list[Path]:
+        """The decoder's ONNX file."""
+        return [self.decoder.entry.path]
+
+    def pasted(self, ctx) -> Pasted | None:
+        """The camera's decoded patches pasted into the report's window (once per view)."""
+        keypoints = ctx.keypoints()
+        if keypoints is None:
+            return None
+
+        def make() -> Pasted:
+            start = time.perf_counter()
+            decoded = self.decoder(keypoints.descriptors)
+            ctx.timings["decode_s"] = time.perf_counter() - start
+            start = time.perf_counter()
+            crop = ctx.report
+            out = paste((crop.out_h, crop.out_w), crop, keypoints, decoded)
+            ctx.timings["paste_s"] = time.perf_counter() - start
+            return out
+
+        return ctx.shared(("pasted", self.decoder.entry.sha256), make)
+
+    def base_image(self, ctx) -> np.ndarray:
+        """What the patches are pasted on: the named cascade's image, else interpolation or grey."""
+        image = None if self.base is None else ctx.image_of(self.base)
+        if image is not None:
+            return image
+        if "C" in self.attrs and ctx.main is not None and "C" in ctx.main.attrs:
+            return ctx.floor_image()
+        return np.full(ctx.shape, GREY, np.float32)
+
+    def reconstruct(self, ctx) -> np.ndarray | None:
+        """The release-setting reconstruction, or None where the camera ships no keypoints."""
+        pasted = self.pasted(ctx)
+        return None if pasted is None else blend(self.base_image(ctx), pasted)
+
+
+def patch_attacks(target, attack, subsets, decoder: PatchDecoder | None) -> tuple[PatchAttack, ...]:
+    """The release-setting attacks a variant allows: with and without colour, when it has both."""
+    if decoder is None or target.keypoints is None or "D" not in attack.attrs:
+        return ()
+    cascades = {a.attrs: a.name for a in (attack, *subsets) if a.cascade is not None}
+    wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(attack.attrs)]
+    return tuple(PatchAttack(a, decoder, cascades.get(a)) for a in wanted)

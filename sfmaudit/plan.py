@@ -7,17 +7,24 @@ every later stage (camera scans, summaries, report) reads only the plan.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from .attack import VISIB_THRESHOLD, Attack, make_attack
+from .attack import (
+    VISIB_THRESHOLD,
+    Attack,
+    CascadeAttack,
+    PlanContext,
+    make_attack,
+    planned_attacks,
+)
 from .cascade import SessionCache, default_models_dir, load_manifest, parse_attrs
 from .gate import DEFAULT_FAIL_ON, Threshold, parse_gate
 from .leak import mean_colour
-from .patches import PatchAttack, PatchDecoder, load_decoder_entry
+from .patches import PatchDecoder, load_decoder_entry
 from .reidentify import Gallery, open_gallery
 from .sfmmap import SfmMap
 from .strip import StripSpec, strip
@@ -38,7 +45,6 @@ class ScanOptions:
     refine: bool = True
     threads: int = 0
     attrs: str | None = None  # `--attrs z,D`: checked against each variant's attributes
-    fail_on: tuple[str, ...] = ()
     subsets: bool = True  # also attack with each subset of a variant's attributes
     release: bool = True  # also attack with each registered camera's own keypoints
     frame: str = "full"  # "full": the whole image; "centre": the paper's central square
@@ -70,19 +76,23 @@ class Variant:
     label: str
     spec: StripSpec | None
     sfm: SfmMap
-    attack: Attack
-    subsets: tuple[Attack, ...] = ()  # attacks that ignore some of the variant's attributes
-    patches: tuple[PatchAttack, ...] = ()  # the release setting: decoded keypoint patches
+    attack: CascadeAttack  # its own attack, on every attribute it keeps
+    attacks: tuple[Attack, ...]  # everything it runs at a view, its own attack first
 
     @property
-    def attacks(self) -> tuple[Attack, ...]:
-        """The variant's own attack first, then the subset attacks."""
-        return (self.attack, *self.subsets)
+    def subsets(self) -> tuple[CascadeAttack, ...]:
+        """The attacks that ignore some of its attributes (an attacker may ignore any)."""
+        return tuple(a for a in self.attacks if a.stage == "subsets_s")
 
     @property
-    def points_key(self) -> float:
-        """Which points it holds: variants of one run subsample with one seed (nested sets)."""
-        return self.spec.keep if self.spec else 1.0
+    def patches(self) -> tuple[Attack, ...]:
+        """The release-setting attacks (a camera's own keypoint shapes)."""
+        return tuple(a for a in self.attacks if a.setting == "release")
+
+    @property
+    def content(self) -> tuple[str, ...]:
+        """Which points and values it holds: variants alike here share reconstructions."""
+        return self.spec.content if self.spec else ()
 
     @cached_property  # a pass over every point: once per variant, not per camera
     def colour(self) -> np.ndarray | None:
@@ -91,12 +101,8 @@ class Variant:
 
     def holds(self, other: Variant) -> bool:
         """Whether an attacker of this variant has everything `other` has (so can run it)."""
-        keypoints = other.sfm.keypoints is None or self.sfm.keypoints is not None
-        return (
-            keypoints
-            and self.points_key >= other.points_key
-            and set(other.attack.attrs) <= set(self.attack.attrs)
-        )
+        mine, theirs = self.spec or StripSpec(), other.spec or StripSpec()
+        return theirs.covers(mine) and set(other.attack.attrs) <= set(self.attack.attrs)
 
 
 @dataclass(frozen=True)
@@ -115,7 +121,7 @@ class ScanPlan:
     time_budget: float | None = None  # seconds for the camera scans
 
 
-def _attack(target: SfmMap, attrs, options: ScanOptions, cache: SessionCache) -> Attack:
+def _attack(target: SfmMap, attrs, options: ScanOptions, cache: SessionCache) -> CascadeAttack:
     """The attack on `target` with `attrs` (None: all it has), from the options."""
     models_dir = options.models_dir or default_models_dir()
     return make_attack(
@@ -142,17 +148,6 @@ def attribute_subsets(attrs: tuple[str, ...]) -> list[tuple[str, ...]]:
     return subsets
 
 
-def patch_attacks(
-    target: SfmMap, attack: Attack, subsets: tuple[Attack, ...], decoder: PatchDecoder | None
-) -> tuple[PatchAttack, ...]:
-    """The release-setting attacks a variant allows: with and without colour, when it has both."""
-    if decoder is None or target.keypoints is None or "D" not in attack.attrs:
-        return ()
-    cascades = {a.attrs: a.name for a in (attack, *subsets) if a.cascade is not None}
-    wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(attack.attrs)]
-    return tuple(PatchAttack(a, decoder, cascades.get(a)) for a in wanted)
-
-
 def open_decoder(options: ScanOptions) -> PatchDecoder | None:
     """The installed descriptor decoder, or None (the release setting is then not attacked)."""
     entry = load_decoder_entry(options.models_dir or default_models_dir())
@@ -165,19 +160,19 @@ def variant(
     options: ScanOptions,
     cache: SessionCache,
     decoder: PatchDecoder | None = None,
-):
-    """The map stripped by `spec`, the attack on what it keeps, and on each subset of that."""
+) -> Variant:
+    """The map stripped by `spec`, its own attack, and every registered attack on it."""
     target = strip(sfm, spec) if spec else sfm
     attrs = parse_attrs(options.attrs, target.attributes) if options.attrs else None
     attack = _attack(target, attrs, options, cache)
-    subsets: tuple[Attack, ...] = ()
+    subsets: tuple[CascadeAttack, ...] = ()
     if options.subsets and attack.cascade is not None:
         found = [_attack(target, sub, options, cache) for sub in attribute_subsets(attack.attrs)]
         # A subset without a model would only repeat the interpolation floor.
-        subsets = tuple(a for a in found if a.cascade is not None)
-    patches = patch_attacks(target, attack, subsets, decoder)
+        subsets = tuple(replace(a, stage="subsets_s") for a in found if a.cascade is not None)
+    attacks = planned_attacks(PlanContext(target, attack, subsets, decoder))
     label = spec.label if spec else "unstripped"
-    return Variant(label, spec, target, attack, subsets, patches)
+    return Variant(label, spec, target, attack, attacks)
 
 
 def _population(sfm: SfmMap) -> int:

@@ -5,33 +5,30 @@ Nothing here prints or writes files; the CLI drives it and `report` writes what 
 
 from __future__ import annotations
 
-import multiprocessing
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
+from dataclasses import replace
 
 import cv2
 import numpy as np
 
-from .attack import Attack
-from .errors import InputError
-from .interpolate import interpolate_colours
-from .leak import (
-    GREY,
-    Candidate,
-    Reference,
-    best_leak,
-    reference_candidates,
-    reference_of,
+from .attack import (
+    Attack,
+    CascadeAttack,
+    Memo,
+    PlanContext,
+    ViewContext,
+    planned_attacks,
 )
-from .patches import PatchAttack, paste
+from .errors import InputError
+from .leak import GREY, Candidate, Reference, best_leak, reference_of
 from .plan import ScanPlan
 from .reidentify import identify
-from .render import Crop, FeatureMap, render
+from .render import FeatureMap
 from .results import CameraResult, reid_metrics  # noqa: F401 (reid_metrics: re-exported)
-from .scores import Scores, Target, load_photo, score
+from .scores import Target, load_photo
 from .sfmmap import SfmMap
 from .viewpoints import View
-from .visibility import visib_sparse
 
 THUMB = 192
 _ERROR_SCALE = 0.5  # absolute RGB error mapped to the top of the error colormap
@@ -50,28 +47,58 @@ def load_view_photo(view: View, size: int) -> tuple[np.ndarray | None, str | Non
     return photo, None, time.perf_counter() - start
 
 
-def _to_size(image: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """The same window at the report's scale (the nets work at their training density)."""
-    if image.shape[:2] == shape[:2]:
-        return image
-    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+def run_attacks(
+    ctx: ViewContext,
+    attacks: tuple[Attack, ...],
+    note: str | None,
+    thumb: int = THUMB,
+    progress: Callable[[str], None] | None = None,
+) -> CameraResult:
+    """Run one variant's attacks at a view (its own attack first) and score every guess.
 
-
-def _attack_image(
-    attack: Attack, rendered: FeatureMap, shape: tuple[int, ...], timings: dict[str, float]
-) -> np.ndarray:
-    """One attack's reconstruction from the rendered points, at the report's size."""
-    fm = attack.restrict(rendered)
-    return _to_size(attack.reconstruct(fm, attack.keep(fm, timings), timings), shape)
-
-
-Memo = dict[tuple, tuple[np.ndarray, Scores]]  # (points, attack) -> image, scores at one view
+    The attack that recovers most of the photo (highest SSIM) is reported; every guess, the
+    no-information references included, goes into the camera's leak score.
+    """
+    view = ctx.view
+    if view.kind == "unusable":  # a camera that cannot project is never rendered
+        return CameraResult(view, 0, 0, None, view.note, {})
+    main = attacks[0]
+    step = progress or (lambda stage: None)
+    fm, keep = ctx.points(main)
+    step("render")
+    main_scores = ctx.run(main)
+    step("inference")
+    result = CameraResult(view, int(fm.valid.sum()), int(keep.sum()), None, note, ctx.timings)
+    result.attack_used = main.family
+    image = ctx.images[main.name]
+    if ctx.target is not None:
+        candidates = [Candidate(main.name, main.kind, main_scores)]
+        for attack in attacks[1:]:
+            start = time.perf_counter()
+            scores = ctx.run(attack)
+            ctx.timings[attack.stage] = ctx.timings.get(attack.stage, 0.0) + (
+                time.perf_counter() - start
+            )
+            if scores is not None:
+                candidates.append(Candidate(attack.name, attack.kind, scores))
+        best = max((c for c in candidates if c.kind == "attack"), key=lambda c: c.scores.ssim)
+        family = {a.name: a.family for a in attacks}
+        image = ctx.image_of(best.name)
+        result.scores, result.attack_used = best.scores, family[best.name]
+        result.candidates = candidates
+        result.reference = reference_of(candidates)
+        result.leak = best_leak(candidates, result.reference)
+    photo = None if ctx.target is None else ctx.target.image
+    result.thumbs = _thumbs(fm, keep, image, photo, result.reference, ctx.colour, thumb)
+    result.image = image
+    step("scoring")
+    return result
 
 
 def scan_view(
     sfm: SfmMap,
     view: View,
-    attack: Attack | tuple[Attack, ...],
+    attack: CascadeAttack | tuple[CascadeAttack, ...],
     size: int,
     photo: np.ndarray | Target | None,
     note: str | None,
@@ -80,139 +107,23 @@ def scan_view(
     floor: bool = True,
     colour: np.ndarray | None = None,
     memo: Memo | None = None,
-    points_key: object = 1.0,
-    patches: tuple[PatchAttack, ...] = (),
+    content: object = (),
+    patches: tuple[Attack, ...] = (),
 ) -> CameraResult:
-    """Render, attack and score one viewpoint.
+    """Render, attack and score one viewpoint with `attack` (and the subset attacks after it).
 
-    `attack` is the variant's attack, optionally followed by attacks on subsets of its
-    attributes (an attacker may ignore any). With `floor`, a cascade is also checked against
-    the interpolation attack on the same points. The attack that recovers most of the photo
-    (highest SSIM) is reported; every guess, and the no-information references (flat grey,
-    flat `colour`), go into the camera's leak score. `memo` shares reconstructions between
-    variants that hold the same points (`points_key`) and attack them the same way.
-    `patches` are the release-setting attacks: at a registered camera whose keypoint shapes
-    the map ships, its own decoded keypoints pasted over the named base reconstruction.
+    The attacks are the registry's for that attack: with `floor`, the interpolation floor;
+    `patches`, the release setting's; and the flat references (grey, `colour`). `memo`
+    shares reconstructions between variants that hold the same points (`content`).
     """
-    if view.kind == "unusable":  # a camera that cannot project is never rendered
-        return CameraResult(view, 0, 0, None, view.note, {})
     attacks = attack if isinstance(attack, tuple) else (attack,)
-    main = attacks[0]
+    subsets = tuple(replace(a, stage="subsets_s") for a in attacks[1:])
+    plan = PlanContext(sfm, attacks[0], subsets, None, floor=floor, patches=patches)
     # A view's photo statistics serve every variant: callers may pass them prepared.
     target = photo if isinstance(photo, Target) or photo is None else Target.of(photo)
-    photo = None if target is None else target.image
-    step = progress or (lambda stage: None)
-    timings: dict[str, float] = {}
-    memo = {} if memo is None else memo
-    start = time.perf_counter()
-    rendered = render(sfm, view.camera, view.cam_from_world, view.crop(main.render_size(size)))
-    fm = main.restrict(rendered)
-    timings["render_s"] = time.perf_counter() - start
-    step("render")
-    keep = main.keep(fm, timings)
-    report = view.crop(size)
-    shape = (report.out_h, report.out_w, 3)
-    key = (points_key, main.key)
-    cached = memo.get(key)
-    image = cached[0] if cached else _to_size(main.reconstruct(fm, keep, timings), shape)
-    step("inference")
-    result = CameraResult(view, int(fm.valid.sum()), int(keep.sum()), None, note, timings)
-    result.attack_used = main.kind
-    if photo is not None:
-        start = time.perf_counter()
-        images = {main.name: image}
-        if key not in memo:
-            memo[key] = (image, score(image, target))
-        candidates = [Candidate(main.name, "attack", memo[key][1])]
-        if floor and main.cascade is not None and fm.rgb is not None:
-            # The fallback attack, at the nets' density: an attacker has both.
-            plain = _to_size(interpolate_colours(fm, visib_sparse(fm)), shape)
-            images["interpolation"] = plain
-            candidates.append(Candidate("interpolation", "attack", score(plain, target)))
-        timings["score_s"] = time.perf_counter() - start
-        start = time.perf_counter()
-        for sub in attacks[1:]:
-            sub_key = (points_key, sub.key)
-            if sub_key not in memo:
-                sub_image = _attack_image(sub, rendered, shape, {})
-                memo[sub_key] = (sub_image, score(sub_image, target))
-            images[sub.name] = memo[sub_key][0]
-            candidates.append(Candidate(sub.name, "attack", memo[sub_key][1]))
-        if len(attacks) > 1:
-            timings["subsets_s"] = time.perf_counter() - start
-        if patches and view.image_id is not None and sfm.keypoints is not None:
-            start = time.perf_counter()
-            release = _release_candidates(
-                sfm, view, patches, fm, images, report, target, memo, points_key, timings
-            )
-            candidates += release
-            timings["patches_s"] = time.perf_counter() - start
-        candidates += reference_candidates(target, colour)
-        best = max((c for c in candidates if c.kind == "attack"), key=lambda c: c.scores.ssim)
-        image = images[best.name]
-        result.scores, result.attack_used = best.scores, _kind(best.name)
-        result.candidates = candidates
-        result.reference = reference_of(candidates)
-        result.leak = best_leak(candidates, result.reference)
-    result.thumbs = _thumbs(fm, keep, image, photo, result.reference, colour, thumb)
-    result.image = image
-    step("scoring")
-    return result
-
-
-def _release_candidates(
-    sfm: SfmMap,
-    view: View,
-    patches: tuple[PatchAttack, ...],
-    fm: FeatureMap,
-    images: dict[str, np.ndarray],
-    report: Crop,
-    target: Target,
-    memo: Memo,
-    points_key: object,
-    timings: dict[str, float],
-) -> list[Candidate]:
-    """The release-setting attacks at a registered camera (none if it ships no keypoints)."""
-    keypoints = pasted = None
-    if any((points_key, p.key) not in memo for p in patches):  # else a variant did it already
-        keypoints = sfm.keypoints.read(sfm, view.image_id)
-        if keypoints is None or not len(keypoints):
-            return []
-    out = []
-    for patch in patches:
-        key = (points_key, patch.key)
-        if key not in memo:
-            if pasted is None:  # every patch attack pastes the same decoded patches
-                start = time.perf_counter()
-                decoded = patch.decoder(keypoints.descriptors)
-                timings["decode_s"] = time.perf_counter() - start
-                start = time.perf_counter()
-                pasted = paste((report.out_h, report.out_w), report, keypoints, decoded)
-                timings["paste_s"] = time.perf_counter() - start
-            image = patch.reconstruct(_patch_base(patch, images, fm, report), pasted)
-            memo[key] = (image, score(image, target))
-        images[patch.name] = memo[key][0]
-        out.append(Candidate(patch.name, "attack", memo[key][1]))
-    return out
-
-
-def _patch_base(
-    patch: PatchAttack, images: dict[str, np.ndarray], fm: FeatureMap, report: Crop
-) -> np.ndarray:
-    """What the patches are pasted on: the named cascade's image, else interpolation or grey."""
-    if patch.base in images:
-        return images[patch.base]
-    shape = (report.out_h, report.out_w, 3)
-    if "C" in patch.attrs and fm.rgb is not None:
-        if "interpolation" not in images:
-            images["interpolation"] = _to_size(interpolate_colours(fm, visib_sparse(fm)), shape)
-        return images["interpolation"]
-    return np.full(shape, GREY, np.float32)
-
-
-def _kind(name: str) -> str:
-    """'cascade', 'interpolation' or 'patches' from a candidate's name (e.g. 'cascade zD')."""
-    return name.split()[0]
+    ctx = ViewContext(sfm, view, size, target, colour, {} if memo is None else memo, content)
+    ctx.main = attacks[0]
+    return run_attacks(ctx, planned_attacks(plan), note, thumb, progress)
 
 
 def _thumbs(
@@ -295,20 +206,11 @@ def scan_one_view(
     memo: Memo = {}  # variants holding the same points share their reconstructions
     out = []
     for variant in plan.variants:
-        result = scan_view(
-            variant.sfm,
-            view,
-            variant.attacks,
-            plan.size,
-            target,
-            note,
-            thumb,
-            progress,
-            colour=variant.colour,
-            memo=memo,
-            points_key=variant.points_key,
-            patches=variant.patches,
+        ctx = ViewContext(
+            variant.sfm, view, plan.size, target, variant.colour, memo, variant.content
         )
+        ctx.main = variant.attack
+        result = run_attacks(ctx, variant.attacks, note, thumb, progress)
         if photo_s:
             result.timings["photo_s"] = photo_s
         if plan.gallery is not None and result.scores is not None and view.image_id is not None:
@@ -319,53 +221,3 @@ def scan_one_view(
         result.image = None  # 200 cameras of full-size images need not stay in memory
         out.append(result)
     return out
-
-
-_WORKER_PLAN: ScanPlan | None = None  # the plan a forked worker inherited
-
-
-def _worker(index: int) -> list[CameraResult]:
-    """One view in a worker process; the view itself stays behind (the parent has it)."""
-    assert _WORKER_PLAN is not None
-    results = scan_one_view(_WORKER_PLAN, _WORKER_PLAN.views[index])
-    for r in results:
-        r.view = None  # pycolmap cameras need not cross the pipe
-    return results
-
-
-def iter_scan(
-    plan: ScanPlan,
-    thumb: int = THUMB,
-    progress: Callable[[str], None] | None = None,
-    jobs: int = 1,
-) -> Iterator[tuple[int, CameraResult]]:
-    """(variant index, result) for every view and variant, in view order.
-
-    With `jobs` > 1 the views run in forked worker processes that inherit the plan (map,
-    sessions, gallery); results are the same as with one job, apart from timings. The plan's
-    onnxruntime sessions must then use one thread each (`ScanOptions.threads=1`): a forked
-    process has no copy of a session's thread pool.
-    """
-    step = progress or (lambda stage: None)
-    # A time budget stops before a view is started once it is spent (views in spread order).
-    deadline = None if plan.time_budget is None else time.monotonic() + plan.time_budget
-    if jobs <= 1 or len(plan.views) <= 1:
-        for view in plan.views:
-            if deadline is not None and time.monotonic() > deadline:
-                return
-            yield from enumerate(scan_one_view(plan, view, thumb, progress))
-        return
-    global _WORKER_PLAN
-    _WORKER_PLAN = plan
-    try:
-        with multiprocessing.get_context("fork").Pool(jobs) as pool:
-            for index, results in enumerate(pool.imap(_worker, range(len(plan.views)))):
-                for i, result in enumerate(results):
-                    result.view = plan.views[index]
-                    for stage in ("render", "inference", "scoring"):
-                        step(stage)
-                    yield i, result
-                if deadline is not None and time.monotonic() > deadline:
-                    return  # leaving the pool terminates the views still running
-    finally:
-        _WORKER_PLAN = None

@@ -10,30 +10,25 @@ from pathlib import Path
 
 import click
 
+from .api import OptionError, Request, Utility, audit, variant_specs
 from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
-from .cluster import RayScan
 from .gate import DEFAULT_FAIL_ON
-from .plan import Gate, ScanOptions, ScanPlan, build_plan
-from .report import ReportFolder, summarise, write_report, write_thumbs
-from .results import CameraResult
-from .scan import iter_scan
-from .sfmmap import SfmMap, load_map
-from .source import MapSource, open_source
-from .strip import StripSpec, release_size
+from .metrics import names
+from .plan import Gate, ScanOptions
+from .strip import StripSpec
 from .terminal import Ui, print_compare, print_scan
-from .utility import variant_utilities
 from .viewpoints import DEFAULT_VIRTUAL
 
 EXIT_UNSCORED = 2  # nothing could be measured: the gate cannot pass what it did not see
 
 FAIL_ON_HELP = (
     "Leak threshold: [mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER over the scored "
-    "cameras, METRIC one of leak, leak_mae, reid, reid_top1, reid_top5, ssim, mae, psnr; bare "
-    "means mean, worst the most leaking camera, upper the upper bound of the mean's 95 % "
-    "interval (for sampled cameras). leak: the share of the gap between the best "
-    "no-information guess (flat grey or mean colour) and the photo that the attack closes "
-    "(0: nothing of the appearance, 1: the photo). reid: how often a reconstruction finds its "
-    "own photo first among the map's photos, above chance (0: chance, 1: always). Repeat or "
+    f"cameras, METRIC one of {', '.join(names())}; bare means mean, worst the most leaking "
+    "camera, upper the upper bound of the mean's 95 % interval (for sampled cameras). leak: "
+    "the share of the gap between the best no-information guess (flat grey or mean colour) and "
+    "the photo that the attack closes (0: nothing of the appearance, 1: the photo). reid: how "
+    "often a reconstruction finds its own photo first among the map's photos, above chance (0: "
+    "chance, 1: always). Repeat or "
     f"comma-separate: any one that holds is a leak (exit 1). Default: {','.join(DEFAULT_FAIL_ON)}"
     ". Why (bench/results/leak.md): a photo blurred by 8 px at 256 px, layout and colours still "
     "recognisable, leaks 0.18 and by 16 px 0.12; depth-only reconstructions stay under 0.03 "
@@ -272,7 +267,6 @@ def _scan_options(opts: dict) -> ScanOptions:
         refine=not opts["no_refine"],
         threads=1 if _jobs(opts) > 1 else opts["threads"],
         attrs=opts.get("attrs"),
-        fail_on=tuple(opts["fail_on"]),
         subsets=opts["subsets"],
         release=opts["release"],
         frame=opts["frame"],
@@ -281,101 +275,30 @@ def _scan_options(opts: dict) -> ScanOptions:
     )
 
 
-def _protected(source: MapSource) -> list[Path]:
-    """Paths of the input a report must neither land in nor replace."""
-    paths = [source.model_dir]
-    paths += [p for p in (source.images_dir, source.database) if p is not None]
-    if "://" not in source.origin and Path(source.origin).exists():
-        paths.append(Path(source.origin))
-    return paths
-
-
-def _plan(sfm: SfmMap, specs: list[StripSpec | None], options: ScanOptions, gate: Gate):
-    """The scan's plan; a bad --attrs is a usage error."""
-    try:
-        return build_plan(sfm, specs, options, gate)
-    except ValueError as e:
-        raise click.BadParameter(str(e), param_hint="'--attrs'") from None
-
-
-def _run(
-    ui: Ui, folder: ReportFolder, plan: ScanPlan, jobs: int = 1, cluster: RayScan | None = None
-) -> tuple[list[list[CameraResult]], list[list[dict[str, str]]]]:
-    """Attack every view of every variant (on `cluster` when given), writing thumbnails."""
-    results: list[list[CameraResult]] = [[] for _ in plan.variants]
-    thumbs: list[list[dict[str, str]]] = [[] for _ in plan.variants]
-    if cluster is not None:
-        ui.note(cluster.describe())
-    with ui.stages(len(plan.views) * len(plan.variants)) as advance:
-        rows = (
-            cluster.iter_scan(plan, progress=advance)
-            if cluster is not None
-            else iter_scan(plan, progress=advance, jobs=jobs)
-        )
-        for i, result in rows:
-            thumbs[i].append(write_thumbs(folder, i, result))
-            result.thumbs = {}  # on disk now; 200 cameras of arrays need not stay in memory
-            results[i].append(result)
-    done = len(results[0])
-    if done < len(plan.views):
-        ui.note(f"time budget spent: {done} of {len(plan.views)} viewpoints scanned")
-    return results, thumbs
-
-
-def _utilities(ui: Ui, plan: ScanPlan, opts: dict) -> list[dict] | None:
-    """What each variant still localises, with the size of what it would ship (compare)."""
-    if not opts.get("utility"):
-        return None
-    scored = [v.image_id for v in plan.views if v.photo is not None and v.image_id is not None]
-    with ui.loading("localising held-out photos against each variant"):
-        found = variant_utilities(
-            plan.sfm,
-            plan.variants,
-            scored,
-            scale=opts["scale"],
-            queries=opts["queries"],
-            seed=plan.seed,
-        )
-        sizes = [release_size(plan.sfm, v.spec) for v in plan.variants]
-    return [{**u.to_dict(), "release": size} for u, size in zip(found, sizes, strict=True)]
-
-
 def _execute(
     ctx: click.Context, map_spec: str, opts: dict, specs: list[StripSpec | None], compare: bool
 ) -> tuple[Ui, dict]:
-    """Load, plan, attack, summarise and write the report; returns the summary."""
-    gate = _gate(opts["fail_on"])
-    options = _scan_options(opts)
+    """The CLI's request through the API, printing as it goes; returns the summary."""
     ui = Ui(opts["quiet"], opts["as_json"])
-    # Connected before the map loads: a wrong address fails in seconds, not after the gallery.
-    cluster = RayScan.connect(opts["ray"], options) if opts["ray"] else None
-    with (
-        open_source(map_spec, opts["database"], opts["images"], progress=ui.bars) as source,
-        ReportFolder(opts["out"], _protected(source)) as folder,
-    ):
-        with ui.loading("loading map"):
-            sfm = load_map(source, options.seed)
-        ui.note("; ".join(f"{k}: {v or 'none found'}" for k, v in source.resolved().items()))
-        plan = _plan(sfm, specs, options, gate)
-        for v in plan.variants:
-            if v.attack.fallback:
-                ui.fallback(v)
-        for text in plan.notes:
-            ui.note(text)
-        results, thumbs = _run(ui, folder, plan, _jobs(opts), cluster)
-        utilities = _utilities(ui, plan, opts) if compare else None
-        summary = summarise(
-            plan,
-            _command_line(ctx),
-            results,
-            thumbs,
-            compare=compare,
-            utilities=utilities,
-            require_recall=opts.get("require_recall"),
-        )
-        write_report(folder, summary, plan.gate.thresholds)
-        folder.commit()
-    return ui, summary
+    request = Request(
+        map_spec,
+        tuple(specs),
+        _scan_options(opts),
+        _gate(opts["fail_on"]),
+        compare=compare,
+        out=opts["out"],
+        database=opts["database"],
+        images=opts["images"],
+        jobs=_jobs(opts),
+        ray=opts["ray"],
+        utility=Utility(opts.get("queries"), opts.get("scale")) if opts.get("utility") else None,
+        require_recall=opts.get("require_recall"),
+        command=_command_line(ctx),
+    )
+    try:
+        return ui, audit(request, ui).summary
+    except OptionError as e:
+        raise click.BadParameter(str(e), param_hint=f"'{e.option}'") from None
 
 
 def _finish(
@@ -480,18 +403,12 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
 
 def _variant_specs(items: tuple[str, ...], keeps: tuple[float, ...], seed: int) -> list[StripSpec]:
     """One what-if variant per --strip value and per --keep value, duplicates dropped."""
-    specs: list[StripSpec] = []
+    if not items and not keeps:
+        raise click.UsageError("nothing to compare: give at least one --strip or --keep")
     try:
-        specs += [StripSpec.parse([item], seed=seed) for item in items]
-        specs += [StripSpec.parse([], keep=k, seed=seed) for k in keeps]
+        return variant_specs(items, keeps, seed)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="'--strip'/'--keep'") from None
-    unique = list(dict.fromkeys(specs))
-    if not unique:
-        raise click.UsageError("nothing to compare: give at least one --strip or --keep")
-    if any(s.label == "unstripped" for s in unique):
-        raise click.BadParameter("a variant strips nothing", param_hint="'--strip'/'--keep'")
-    return unique
 
 
 @click.command(cls=RecordingCommand)

@@ -6,64 +6,249 @@ import shutil
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
-from . import database as db
-from .colmap_io import read_reconstruction
 from .errors import InputError
+from .files import replace_folder
+from .readers import MapReader, ReleaseEdits, reader_of
 from .sfmmap import SfmMap
 
-STRIPPABLE = ("color", "sift", "keypoints")
+
+class Strip(Protocol):
+    """One step of a release: what it removes or changes, and how it names itself."""
+
+    token: str  # how `--strip` names it
+    label: str  # how reports name it, e.g. "no color"
+    removes: frozenset[str]  # attributes it takes away: "C" colour, "D" descriptors, "K" shapes
+    alters: bool  # whether it changes the points or values it keeps (no image may be shared)
+    order: int  # steps apply in this order (a subsample first)
+
+    @property
+    def fingerprint(self) -> str:
+        """What it does, parameters included: two steps with one fingerprint are the same."""
+
+    def covers(self, other: Strip) -> bool:
+        """Whether it strips at least what `other` strips (so its map holds less)."""
+
+    def apply(self, sfm: SfmMap) -> SfmMap:
+        """The map without what it strips."""
 
 
 @dataclass(frozen=True)
-class StripSpec:
-    """What to remove: colour, descriptors, keypoint shapes, and the fraction of points to keep.
+class DropAttribute:
+    """Removes an attribute: colour, descriptors (and with them keypoint shapes), or shapes."""
 
-    `keypoints` removes what the release setting of the attack reads beyond the paper's: the
-    database's keypoint shapes (scale, orientation) and every keypoint no 3D point observes.
+    token: str
+    label: str
+    removes: frozenset[str]
+    alters: bool = False
+    order: int = 1
+
+    @property
+    def fingerprint(self) -> str:
+        """The token: it has no parameters."""
+        return self.token
+
+    def covers(self, other: Strip) -> bool:
+        """Another attribute strip whose attributes are among its own."""
+        return not other.alters and other.removes <= self.removes
+
+    def apply(self, sfm: SfmMap) -> SfmMap:
+        """The map without the attribute."""
+        out = sfm
+        if "C" in self.removes:
+            out = replace(out, rgb=None)
+        if "D" in self.removes:
+            out = replace(out, descriptors=None)
+        if "K" in self.removes:
+            out = replace(out, keypoints=None)
+        return out
+
+
+@dataclass(frozen=True)
+class Subsample:
+    """Keeps a seeded random fraction of the points (the fractions of one seed are nested)."""
+
+    keep: float
+    seed: int = 0
+    token: str = "keep"
+    removes: frozenset[str] = frozenset()
+    alters: bool = True
+    order: int = 0
+
+    @property
+    def label(self) -> str:
+        """e.g. 'keep 50%'."""
+        return f"keep {self.keep:.0%}"
+
+    @property
+    def fingerprint(self) -> str:
+        """Fraction and seed."""
+        return f"keep={self.keep!r}@{self.seed}"
+
+    def covers(self, other: Strip) -> bool:
+        """A subsample of no more points with the same seed (a subset of its points)."""
+        return isinstance(other, Subsample) and other.seed == self.seed and self.keep <= other.keep
+
+    def apply(self, sfm: SfmMap) -> SfmMap:
+        """The map restricted to the subsample; its keypoints to the points' observations."""
+        out = keep_points(sfm, subsample(sfm.num_points, self.keep, self.seed))
+        if out.keypoints is not None:  # a subsample ships only its points' observations
+            out = replace(out, keypoints=replace(out.keypoints, observed_only=True))
+        return out
+
+
+COLOR = DropAttribute("color", "no color", frozenset("C"))
+SIFT = DropAttribute("sift", "no sift", frozenset("DK"))
+KEYPOINTS = DropAttribute("keypoints", "no keypoints", frozenset("K"))
+
+# token -> the step it names (hloc-style: one line per strip); `keep=F` is parsed apart.
+STRIPS: dict[str, Strip] = {
+    "color": COLOR,
+    "colour": COLOR,
+    "sift": SIFT,
+    "descriptors": SIFT,
+    "keypoints": KEYPOINTS,
+    "geometry": KEYPOINTS,
+}
+
+
+def check_keep(keep: float) -> float:
+    """`keep` if it is a fraction in (0, 1]; ValueError otherwise."""
+    if not 0 < keep <= 1:
+        raise ValueError(f"keep fraction must be in (0, 1], got {keep:g}")
+    return keep
+
+
+class StripSpec:
+    """A release: the composition of strip steps (colour, descriptors, shapes, a subsample...).
+
+    `StripSpec(color=True, keep=0.5)` names the built-in steps; `steps` adds any registered
+    others. Two specs with the same steps are equal, whatever order they were given in.
     """
 
-    color: bool = False
-    sift: bool = False
-    keep: float = 1.0
-    seed: int = 0
-    keypoints: bool = False
+    __slots__ = ("steps",)
+
+    def __init__(
+        self,
+        color: bool = False,
+        sift: bool = False,
+        keep: float = 1.0,
+        seed: int = 0,
+        keypoints: bool = False,
+        steps: tuple[Strip, ...] = (),
+    ):
+        chosen = [COLOR] * color + [SIFT] * sift + [KEYPOINTS] * keypoints + list(steps)
+        if keep < 1:
+            chosen.append(Subsample(check_keep(keep), seed))
+        unique = {s.fingerprint: s for s in chosen}
+        ordered = sorted(unique.values(), key=lambda s: (s.order, s.fingerprint))
+        object.__setattr__(self, "steps", tuple(ordered))
+
+    def __setattr__(self, name, value):
+        raise AttributeError("StripSpec is immutable")
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, StripSpec) and self.fingerprint == other.fingerprint
+
+    def __hash__(self) -> int:
+        return hash(self.fingerprint)
+
+    def __repr__(self) -> str:
+        return f"StripSpec({self.fingerprint or 'unstripped'})"
+
+    def __reduce__(self):
+        return (StripSpec, (False, False, 1.0, 0, False, self.steps))
 
     @classmethod
     def parse(
         cls, items: tuple[str, ...] | list[str], keep: float = 1.0, seed: int = 0
     ) -> StripSpec:
         """Parse `--strip color --strip sift --strip keep=0.5` style items (comma lists too)."""
-        color = sift = keypoints = False
+        steps: list[Strip] = []
         for item in (part.strip() for raw in items for part in raw.split(",")):
-            if item == "color" or item == "colour":
-                color = True
-            elif item in ("sift", "descriptors"):
-                sift = True
-            elif item in ("keypoints", "geometry"):
-                keypoints = True
-            elif item.startswith("keep="):
+            if item.startswith("keep="):
                 try:
                     keep *= float(item[5:])
                 except ValueError:
                     raise ValueError(f"bad keep fraction in '{item}'") from None
+            elif item in STRIPS:
+                steps.append(STRIPS[item])
             elif item:
-                raise ValueError(
-                    f"unknown strip '{item}' (use color, sift, keypoints or keep=<fraction>)"
-                )
-        if not 0 < keep <= 1:
-            raise ValueError(f"keep fraction must be in (0, 1], got {keep:g}")
-        return cls(color=color, sift=sift, keep=keep, seed=seed, keypoints=keypoints)
+                names = ", ".join(dict.fromkeys(s.token for s in STRIPS.values()))
+                raise ValueError(f"unknown strip '{item}' (use {names} or keep=<fraction>)")
+        return cls(keep=check_keep(keep), seed=seed, steps=tuple(steps))
+
+    @property
+    def fingerprint(self) -> str:
+        """Every step's fingerprint: what decides the release."""
+        return "+".join(s.fingerprint for s in self.steps)
+
+    @property
+    def content(self) -> tuple[str, ...]:
+        """The steps that change the points or values kept: variants alike here share images."""
+        return tuple(s.fingerprint for s in self.steps if s.alters)
+
+    @property
+    def removes(self) -> frozenset[str]:
+        """Every attribute it removes."""
+        return frozenset().union(*(s.removes for s in self.steps))
+
+    def covers(self, other: StripSpec) -> bool:
+        """Whether every step of `other` is covered by one of its own (it holds less)."""
+        return all(any(mine.covers(s) for mine in self.steps) for s in other.steps)
+
+    @property
+    def color(self) -> bool:
+        """Whether colour is removed."""
+        return "C" in self.removes
+
+    @property
+    def sift(self) -> bool:
+        """Whether descriptors are removed."""
+        return "D" in self.removes
+
+    @property
+    def keypoints(self) -> bool:
+        """Whether the keypoint-shape strip is one of its steps (with sift it is implied)."""
+        return KEYPOINTS in self.steps
+
+    @property
+    def keep(self) -> float:
+        """The fraction of points kept."""
+        return min((s.keep for s in self.steps if isinstance(s, Subsample)), default=1.0)
+
+    @property
+    def seed(self) -> int:
+        """The subsample's seed (0 without one)."""
+        return next((s.seed for s in self.steps if isinstance(s, Subsample)), 0)
+
+    @property
+    def tokens(self) -> list[str]:
+        """`--strip` items that give it back (a subsample is --keep), covered steps left out."""
+        return [s.token for s in self._shown() if not isinstance(s, Subsample)]
+
+    def _shown(self) -> list[Strip]:
+        """Its steps in label order, without those another covers (no sift implies no shapes)."""
+        shown = [
+            s
+            for s in self.steps
+            if not any(o is not s and o.covers(s) and not s.covers(o) for o in self.steps)
+        ]
+        return sorted(shown, key=lambda s: (isinstance(s, Subsample), _rank(s)))
 
     @property
     def label(self) -> str:
         """Short human name, e.g. 'no color, no sift, keep 50%'."""
-        parts = ["no color"] * self.color + ["no sift"] * self.sift
-        parts += ["no keypoints"] * (self.keypoints and not self.sift)
-        parts += [f"keep {self.keep:.0%}"] if self.keep < 1 else []
-        return ", ".join(parts) or "unstripped"
+        return ", ".join(s.label for s in self._shown()) or "unstripped"
+
+
+def _rank(step: Strip) -> int:
+    """Where a step's label goes: the registry's order (colour, sift, keypoints, others)."""
+    tokens = list(dict.fromkeys(s.token for s in STRIPS.values()))
+    return tokens.index(step.token) if step.token in tokens else len(tokens)
 
 
 def keep_points(sfm: SfmMap, keep: np.ndarray) -> SfmMap:
@@ -92,18 +277,10 @@ def subsample(num_points: int, fraction: float, seed: int) -> np.ndarray:
 
 
 def strip(sfm: SfmMap, spec: StripSpec) -> SfmMap:
-    """A new map without the attributes `spec` removes."""
+    """A new map without what `spec`'s steps remove."""
     out = sfm
-    if spec.keep < 1:
-        out = keep_points(out, subsample(out.num_points, spec.keep, spec.seed))
-        if out.keypoints is not None:  # a subsample ships only its points' observations
-            out = replace(out, keypoints=replace(out.keypoints, observed_only=True))
-    if spec.color:
-        out = replace(out, rgb=None)
-    if spec.sift:
-        out = replace(out, descriptors=None)
-    if spec.sift or spec.keypoints:
-        out = replace(out, keypoints=None)
+    for step in spec.steps:
+        out = step.apply(out)
     return out
 
 
@@ -132,57 +309,26 @@ def _check_output(out: Path, sfm: SfmMap, force: bool = False) -> None:
             raise InputError(out, "output must not lie inside the input map")
 
 
-def _kept_keypoints(sfm: SfmMap, database: Path) -> dict[int, np.ndarray]:
-    """Database image_id -> keypoint indices that the kept points' tracks observe."""
-    by_name = db.read_images(database)
-    order = np.argsort(sfm.track_image_ids, kind="stable")
-    ids, starts = np.unique(sfm.track_image_ids[order], return_index=True)
-    groups = np.split(sfm.track_point2D_idxs[order], starts[1:]) if len(order) else []
-    out = {}
-    for image_id, keypoints in zip(ids.tolist(), groups, strict=True):
-        row = by_name.get(sfm.images[image_id].name) if image_id in sfm.images else None
-        if row is not None:
-            out[row.image_id] = keypoints
-    return out
-
-
 def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False) -> None:
-    """Write `strip(sfm, spec)` as a COLMAP model (+ database) in `out`, all or nothing."""
+    """Write `strip(sfm, spec)` in the source's format (+ database) in `out`, all or nothing."""
     if sfm.source is None:
         raise ValueError("the map has no source files to strip")
     _check_output(out, sfm, force)
     stripped = strip(sfm, spec)
-    source = sfm.source
-    rec = read_reconstruction(source.model_dir, source.model_format)
-    kept = set(stripped.point3D_ids.tolist())
-    for point3D_id in [p for p in rec.points3D if p not in kept]:
-        rec.delete_point3D(point3D_id)
-    if stripped.rgb is None:
-        black = np.zeros(3, np.uint8)
-        for point in rec.points3D.values():
-            point.color = black
+    edits = ReleaseEdits(
+        point3D_ids=stripped.point3D_ids,
+        # A map whose points share one colour carries none (sfmmap): it too ships black.
+        drop_color=spec.color or stripped.rgb is None,
+        drop_descriptors=spec.sift,
+        drop_shapes=spec.keypoints,
+        # A subsample, and a release without keypoint shapes, ship only observed keypoints.
+        observed_only=spec.keep < 1 or spec.keypoints,
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".sfmaudit-strip-", dir=out.parent))
     try:
-        (rec.write_binary if source.model_format == "bin" else rec.write_text)(str(tmp))
-        if source.database is not None:
-            # A subsample, and a release without keypoint shapes, ship only observed keypoints.
-            observed = spec.keep < 1 or spec.keypoints
-            keep_rows = _kept_keypoints(stripped, source.database) if observed else None
-            db.copy_database(
-                source.database,
-                tmp / "database.db",
-                drop_descriptors=spec.sift,
-                keep_rows=keep_rows,
-                drop_shapes=spec.keypoints,
-            )
-        old = None
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=".sfmaudit-old-", dir=out.parent))
-            out.rename(old / "model")
-        tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        reader_of(sfm.source).write_release(sfm.source, stripped, edits, tmp)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -191,27 +337,20 @@ def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False)
 def release_size(sfm: SfmMap, spec: StripSpec | None) -> dict[str, int] | None:
     """Bytes of the model files and database the variant would ship (written to a scratch dir)."""
     source = sfm.source
-    if source is None or source.model_format not in ("bin", "txt"):
+    reader = None if source is None else reader_of(source)
+    if reader is None or source.model_format not in reader.formats:
         return None
     if spec is None:
-        folder, database = Path(source.model_dir), source.database
-    else:
-        scratch = Path(tempfile.mkdtemp(prefix=".sfmaudit-size-"))
-        try:
-            write_stripped(sfm, spec, scratch / "map")
-            return _sizes(scratch / "map", scratch / "map" / "database.db")
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
-    return _sizes(folder, database)
+        return _sizes(reader, Path(source.model_dir), source.database)
+    scratch = Path(tempfile.mkdtemp(prefix=".sfmaudit-size-"))
+    try:
+        write_stripped(sfm, spec, scratch / "map")
+        return _sizes(reader, scratch / "map", scratch / "map" / "database.db")
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _sizes(folder: Path, database: Path | None) -> dict[str, int]:
-    """Model bytes (cameras, images, points3D) and database bytes."""
-    model = sum(
-        (folder / f"{n}.{e}").stat().st_size
-        for n in ("cameras", "images", "points3D")
-        for e in ("bin", "txt")
-        if (folder / f"{n}.{e}").is_file()
-    )
+def _sizes(reader: MapReader, folder: Path, database: Path | None) -> dict[str, int]:
+    """Model bytes (the reader's model files) and database bytes."""
     db_bytes = database.stat().st_size if database is not None and database.is_file() else 0
-    return {"model_bytes": model, "database_bytes": db_bytes}
+    return {"model_bytes": reader.model_bytes(folder), "database_bytes": db_bytes}

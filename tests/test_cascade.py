@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_map
+from conftest import REPO, make_map, map_source
 
 from sfmaudit.attack import make_attack
 from sfmaudit.cascade import (
@@ -33,8 +33,6 @@ from sfmaudit.errors import InputError
 from sfmaudit.render import render_image
 from sfmaudit.sfmmap import load_map
 from sfmaudit.strip import StripSpec, strip
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _export(module, inputs: dict, path: Path) -> None:
@@ -128,22 +126,11 @@ def build_models(
     return folder
 
 
-def _source(root: Path, photos: bool = True):
-    """A MapSource-like view of a make_map() folder."""
-    return types.SimpleNamespace(
-        origin=str(root),
-        model_dir=root / "sparse" / "0",
-        model_format="bin",
-        database=root / "database.db",
-        images_dir=root / "images" if photos else None,
-    )
-
-
 @pytest.fixture(scope="module")
 def sfm(tmp_path_factory):
     """A colour + SIFT map with photos."""
     root = make_map(tmp_path_factory.mktemp("cascade") / "map", photos=True)
-    return load_map(_source(root))
+    return load_map(map_source(root, photos=True))
 
 
 @pytest.fixture(scope="module")
@@ -279,20 +266,20 @@ def test_variant_follows_the_map_attributes(sfm, models):
     assert _attack(sfm, models).variant == "zDC"
     no_sift = strip(sfm, StripSpec(sift=True))
     attack = _attack(no_sift, models)
-    assert attack.kind == "cascade" and attack.variant == "zC"
+    assert attack.family == "cascade" and attack.variant == "zC"
     assert {e.variant for e in attack.cascade.entries} == {"zC"}
 
 
 def test_missing_variant_falls_back_to_interpolation(sfm, models):
     attack = _attack(strip(sfm, StripSpec(color=True)), models)  # zD: not installed
-    assert attack.kind == "interpolation"
+    assert attack.family == "interpolation"
     assert "no model for variant zD" in attack.fallback and "zC, zDC" in attack.fallback
     assert attack.visibility == "sparse"
 
 
 def test_attrs_option_picks_a_subset_variant(sfm, models):
     attack = _attack(sfm, models, attrs=("z", "C"))
-    assert attack.variant == "zC" and attack.kind == "cascade"
+    assert attack.variant == "zC" and attack.family == "cascade"
 
 
 def test_visibility_net_without_visibnet_is_an_input_error(sfm, tmp_path):
@@ -310,7 +297,7 @@ def test_size_must_suit_the_models(sfm, models):
 def test_missing_refinenet_uses_the_coarse_output(sfm, tmp_path):
     folder = build_models(tmp_path / "m", ("zDC",), nets=("visib", "coarse"))
     attack = _attack(sfm, folder)
-    assert attack.kind == "cascade" and not attack.refine and attack.visibility == "net"
+    assert attack.family == "cascade" and not attack.refine and attack.visibility == "net"
 
 
 # ---------------------------------------------------------------- the cascade itself
@@ -327,7 +314,7 @@ def test_visibility_mask_is_applied_before_coarsenet(sfm, models):
     far = fm.valid & ~near
     # The tiny VisibNet keeps exactly the nearer half; with ties at the cut both ways are fine.
     assert keep[near].mean() > 0.95 and keep[far].mean() < 0.05
-    image = attack.reconstruct(fm, keep, timings)
+    image = attack.run_on(fm, keep, timings)
     colour = fm.rgb.astype(np.float32) / 255
     np.testing.assert_allclose(image[keep], colour[keep], atol=1e-5)
     dropped = far & ~keep
@@ -361,9 +348,9 @@ def test_refinenet_runs_on_the_coarse_output(sfm, models):
     coarse_only = _attack(sfm, models, refine=False, visibility="none")
     refined = _attack(sfm, models, visibility="none")
     assert refined.refine and not coarse_only.refine
-    a = coarse_only.reconstruct(fm, fm.valid, {})
+    a = coarse_only.run_on(fm, fm.valid, {})
     timings: dict = {}
-    b = refined.reconstruct(fm, fm.valid, timings)
+    b = refined.run_on(fm, fm.valid, timings)
     # refine halves the tanh-space output: image_b = (0.5 * (2a - 1) + 1) / 2
     np.testing.assert_allclose(b, 0.5 * (2 * a - 1) * 0.5 + 0.5, atol=1e-5)
     assert "refine_s" in timings
@@ -471,7 +458,7 @@ def test_a_whole_frame_of_any_size_goes_through_the_nets_and_comes_back_at_its_s
     fm = render(sfm, camera, image.cam_from_world, crop)
     attack = _attack(sfm, models, visibility="net")
     keep = attack.keep(fm, {})
-    out = attack.reconstruct(fm, keep, {})
+    out = attack.run_on(fm, keep, {})
     assert fm.depth.shape == (100, 134) and out.shape == (100, 134, 3)
     # The coarse test net copies colour: a pixel holding a kept point comes back as its colour.
     ys, xs = np.nonzero(keep & fm.valid)

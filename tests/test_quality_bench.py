@@ -14,7 +14,10 @@ from conftest import EXAMPLE, REPO
 from sfmaudit.errors import InputError
 from sfmaudit.train.build import BuildOptions, build_scene
 
-pytestmark = pytest.mark.skipif(not (EXAMPLE / "sparse").is_dir(), reason="example map absent")
+pytestmark = [
+    pytest.mark.slow,  # builds a scene cache and trains tiny models: about 40 s
+    pytest.mark.skipif(not (EXAMPLE / "sparse").is_dir(), reason="example map absent"),
+]
 
 SIZE = 64
 TABLE4_KEYS = {
@@ -277,7 +280,7 @@ def test_gallery_rewrites_only_the_marked_section():
 def test_gallery_strips_come_from_spread_cameras(tmp_path):
     (tmp_path / "stale.png").write_bytes(b"")
     rows, attack, release = gallery.make_gallery(tmp_path / "no-models", 2, SIZE, 0, 1, tmp_path)
-    assert attack.kind == "interpolation" and len(rows) == 2 and not release
+    assert attack.family == "interpolation" and len(rows) == 2 and not release
     assert sorted(p.name for p in tmp_path.glob("*.png")) == sorted(
         Path(r["png"]).name for r in rows
     )

@@ -1,0 +1,325 @@
+"""The Python API: scan and compare a map as the CLI does, and get the same summary back.
+
+    from sfmaudit import api
+    summary = api.scan("project/", out="report/", size=256, max_cameras=8)
+    summary = api.compare("project/", strips=["color", "sift"], keeps=[0.5])
+
+`sfmaudit scan` and `sfmaudit compare` are thin wrappers over `audit`, and so are the bench
+scripts and Ray runs: one path from a MAP to summary.json.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shlex
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+from .executor import run_views
+from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
+from .report import ReportFolder, summarise, write_report, write_thumbs
+from .results import CameraResult
+from .sfmmap import SfmMap, load_map
+from .source import MapSource, open_source
+from .strip import StripSpec, release_size
+from .utility import variant_utilities
+
+
+class OptionError(ValueError):
+    """An option the map cannot take (e.g. `--attrs` it lacks): a usage error, not bad input."""
+
+    def __init__(self, option: str, problem: str):
+        super().__init__(problem)
+        self.option = option
+
+
+class Reporter(Protocol):
+    """Where a run says what it does (the CLI's `terminal.Ui`; `Silent` by default)."""
+
+    bars: bool  # whether downloads and stages show progress bars
+
+    def note(self, text: str) -> None:
+        """An informational line."""
+
+    def fallback(self, variant: Variant) -> None:
+        """A variant is attacked without a trained model."""
+
+    def loading(self, what: str) -> contextlib.AbstractContextManager:
+        """Around a step of unknown length."""
+
+    def stages(self, total: int) -> contextlib.AbstractContextManager[Callable[[str], None]]:
+        """Around the camera scans; gives `advance(stage)`."""
+
+
+@dataclass
+class Silent:
+    """A reporter that keeps what it was told (`notes`) and prints nothing."""
+
+    bars: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    def note(self, text: str) -> None:
+        """Kept in `notes`."""
+        self.notes.append(text)
+
+    def fallback(self, variant: Variant) -> None:
+        """Kept in `notes`."""
+        self.notes.append(f"{variant.label}: {variant.attack.fallback}")
+
+    @contextlib.contextmanager
+    def loading(self, what: str) -> Iterator[None]:
+        """Nothing to show."""
+        yield
+
+    @contextlib.contextmanager
+    def stages(self, total: int) -> Iterator[Callable[[str], None]]:
+        """Nothing to show."""
+        yield lambda stage: None
+
+
+@dataclass(frozen=True)
+class Utility:
+    """`compare`'s localisation of held-out photos against each variant."""
+
+    queries: int | None = None  # a seeded sample of N registered photos (None: scored cameras)
+    scale: float | None = None  # metres per map unit (None: shares of the scene's extent)
+
+
+@dataclass(frozen=True)
+class Request:
+    """One audit: the map, its variants (None: as it is), the options and where to write."""
+
+    map: str | Path | SfmMap
+    specs: tuple[StripSpec | None, ...] = (None,)
+    options: ScanOptions = ScanOptions()
+    gate: Gate = field(default_factory=lambda: Gate.parse(()))
+    compare: bool = False
+    out: Path | None = None  # None: the report is made in a scratch folder and dropped
+    database: Path | None = None
+    images: Path | None = None
+    jobs: int = 1
+    ray: str | None = None  # a Ray cluster's address ("auto": the running one)
+    utility: Utility | None = None  # compare only: None skips localisation
+    require_recall: float | None = None
+    command: str | None = None  # what summary.json records as the command
+
+
+@dataclass
+class Audit:
+    """A finished audit: the summary (summary.json), the plan and every camera's result."""
+
+    summary: dict
+    plan: ScanPlan
+    results: list[list[CameraResult]]
+
+
+def scan(
+    map: str | Path | SfmMap,
+    out: str | Path | None = None,
+    *,
+    strip: Sequence[str] = (),
+    keep: float = 1.0,
+    fail_on: Sequence[str] = (),
+    jobs: int = 1,
+    ray: str | None = None,
+    database: str | Path | None = None,
+    images: str | Path | None = None,
+    reporter: Reporter | None = None,
+    **options,
+) -> dict:
+    """`sfmaudit scan`: the summary.json of attacking `map` (options: `ScanOptions` fields)."""
+    opts = _options(options, jobs)
+    spec = StripSpec.parse(list(strip), keep=keep, seed=opts.seed) if strip or keep < 1 else None
+    request = Request(
+        map,
+        (spec,),
+        opts,
+        Gate.parse(tuple(fail_on)),
+        out=_path(out),
+        database=_path(database),
+        images=_path(images),
+        jobs=jobs,
+        ray=ray,
+    )
+    return audit(request, reporter).summary
+
+
+def compare(
+    map: str | Path | SfmMap,
+    out: str | Path | None = None,
+    *,
+    strips: Sequence[str] = (),
+    keeps: Sequence[float] = (),
+    utility: bool = True,
+    queries: int | None = None,
+    scale: float | None = None,
+    require_recall: float | None = None,
+    fail_on: Sequence[str] = (),
+    jobs: int = 1,
+    ray: str | None = None,
+    database: str | Path | None = None,
+    images: str | Path | None = None,
+    reporter: Reporter | None = None,
+    **options,
+) -> dict:
+    """`sfmaudit compare`: one variant per item of `strips` (a comma list strips together)
+    and per fraction of `keeps`, beside the map as it is."""
+    opts = _options(options, jobs)
+    specs = variant_specs(strips, keeps, opts.seed)
+    request = Request(
+        map,
+        (None, *specs),
+        opts,
+        Gate.parse(tuple(fail_on)),
+        compare=True,
+        out=_path(out),
+        database=_path(database),
+        images=_path(images),
+        jobs=jobs,
+        ray=ray,
+        utility=Utility(queries, scale) if utility else None,
+        require_recall=require_recall,
+    )
+    return audit(request, reporter).summary
+
+
+def variant_specs(items: Sequence[str], keeps: Sequence[float], seed: int) -> list[StripSpec]:
+    """One what-if variant per strip item and per keep fraction, duplicates dropped.
+
+    ValueError for a bad item, for none at all, and for one that strips nothing.
+    """
+    specs = [StripSpec.parse([item], seed=seed) for item in items]
+    specs += [StripSpec.parse([], keep=k, seed=seed) for k in keeps]
+    unique = list(dict.fromkeys(specs))
+    if not unique:
+        raise ValueError("nothing to compare: give at least one strip or keep fraction")
+    if any(not s.steps for s in unique):
+        raise ValueError("a variant strips nothing")
+    return unique
+
+
+def audit(request: Request, reporter: Reporter | None = None) -> Audit:
+    """Load, plan, attack, summarise and write the report of one request."""
+    from .cluster import RayScan
+
+    say = reporter or Silent()
+    options = request.options
+    # Connected before the map loads: a wrong address fails in seconds, not after the gallery.
+    cluster = RayScan.connect(request.ray, options) if request.ray else None
+    with contextlib.ExitStack() as stack:
+        sfm = _load(stack, request, say)
+        source = sfm.source
+        out = request.out or Path(stack.enter_context(tempfile.TemporaryDirectory())) / "r"
+        folder = stack.enter_context(ReportFolder(out, _protected(source)))
+        try:
+            plan = build_plan(sfm, list(request.specs), options, request.gate)
+        except ValueError as e:
+            raise OptionError("--attrs", str(e)) from None
+        for v in plan.variants:
+            if v.attack.fallback:
+                say.fallback(v)
+        for text in plan.notes:
+            say.note(text)
+        results, thumbs = _scan(say, folder, plan, request.jobs, cluster)
+        utilities = _utilities(say, plan, request) if request.compare else None
+        summary = summarise(
+            plan,
+            request.command or _command(request),
+            results,
+            thumbs,
+            compare=request.compare,
+            utilities=utilities,
+            require_recall=request.require_recall,
+        )
+        write_report(folder, summary, plan.gate.thresholds)
+        folder.commit()
+    return Audit(summary, plan, results)
+
+
+def _load(stack: contextlib.ExitStack, request: Request, say: Reporter) -> SfmMap:
+    """The request's map: loaded from its source, or as given."""
+    if isinstance(request.map, SfmMap):
+        return request.map
+    source = stack.enter_context(
+        open_source(str(request.map), request.database, request.images, progress=say.bars)
+    )
+    with say.loading("loading map"):
+        sfm = load_map(source, request.options.seed)
+    say.note("; ".join(f"{k}: {v or 'none found'}" for k, v in source.resolved().items()))
+    return sfm
+
+
+def _scan(
+    say: Reporter, folder: ReportFolder, plan: ScanPlan, jobs: int, cluster
+) -> tuple[list[list[CameraResult]], list[list[dict[str, str]]]]:
+    """Attack every view of every variant, writing thumbnails as results come."""
+    results: list[list[CameraResult]] = [[] for _ in plan.variants]
+    thumbs: list[list[dict[str, str]]] = [[] for _ in plan.variants]
+    if cluster is not None:
+        say.note(cluster.describe())
+    with say.stages(len(plan.views) * len(plan.variants)) as advance:
+        for i, result in run_views(plan, jobs=jobs, cluster=cluster, progress=advance):
+            thumbs[i].append(write_thumbs(folder, i, result))
+            result.thumbs = {}  # on disk now; 200 cameras of arrays need not stay in memory
+            results[i].append(result)
+    done = len(results[0])
+    if done < len(plan.views):
+        say.note(f"time budget spent: {done} of {len(plan.views)} viewpoints scanned")
+    return results, thumbs
+
+
+def _utilities(say: Reporter, plan: ScanPlan, request: Request) -> list[dict] | None:
+    """What each variant still localises, with the size of what it would ship (compare)."""
+    if request.utility is None:
+        return None
+    scored = [v.image_id for v in plan.views if v.photo is not None and v.image_id is not None]
+    with say.loading("localising held-out photos against each variant"):
+        found = variant_utilities(
+            plan.sfm,
+            plan.variants,
+            scored,
+            scale=request.utility.scale,
+            queries=request.utility.queries,
+            seed=plan.seed,
+        )
+        sizes = [release_size(plan.sfm, v.spec) for v in plan.variants]
+    return [{**u.to_dict(), "release": size} for u, size in zip(found, sizes, strict=True)]
+
+
+def _protected(source: MapSource | None) -> list[Path]:
+    """Paths of the input a report must neither land in nor replace."""
+    if source is None:
+        return []
+    paths = [source.model_dir]
+    paths += [p for p in (source.images_dir, source.database) if p is not None]
+    if "://" not in source.origin and Path(source.origin).exists():
+        paths.append(Path(source.origin))
+    return paths
+
+
+def _options(options: dict, jobs: int) -> ScanOptions:
+    """`ScanOptions` from keyword arguments; forked workers need one-thread sessions."""
+    opts = ScanOptions(**options)
+    if jobs > 1 and opts.threads != 1:
+        opts = ScanOptions(**{**options, "threads": 1})
+    return opts
+
+
+def _path(value: str | Path | None) -> Path | None:
+    """A path argument as a Path."""
+    return None if value is None else Path(value)
+
+
+def _command(request: Request) -> str:
+    """The CLI line the request amounts to, for summary.json."""
+    name = "compare" if request.compare else "scan"
+    where = "MAP" if isinstance(request.map, SfmMap) else str(request.map)
+    args = ["sfmaudit", name, where, "-o", str(request.out or "(none)")]
+    for spec in request.specs:
+        if spec is not None:
+            args += [a for t in spec.tokens for a in ("--strip", t)]
+            args += ["--keep", f"{spec.keep:g}"] if spec.keep < 1 else []
+    return shlex.join(args)
