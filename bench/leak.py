@@ -30,16 +30,17 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from sfmaudit.api import Request, audit  # noqa: E402
 from sfmaudit.leak import (  # noqa: E402
     Candidate,
     best_leak,
     reference_candidates,
     reference_of,
 )
-from sfmaudit.plan import Gate, ScanOptions, build_plan  # noqa: E402
+from sfmaudit.plan import ScanOptions  # noqa: E402
 from sfmaudit.reidentify import identify  # noqa: E402
-from sfmaudit.report import dominate, variant_record  # noqa: E402
-from sfmaudit.scan import iter_scan, load_view_photo, reid_metrics  # noqa: E402
+from sfmaudit.results import reid_metrics  # noqa: E402
+from sfmaudit.scan import load_view_photo  # noqa: E402
 from sfmaudit.scores import Target, score  # noqa: E402
 from sfmaudit.sfmmap import SfmMap, choose_track_elements, load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
@@ -100,16 +101,9 @@ def controls(plan, gallery) -> list[dict]:
 def run_scene(name: str, sfm: SfmMap, options: ScanOptions) -> dict:
     """Every variant of one scene on the same cameras, and the controls."""
     start = time.perf_counter()
-    plan = build_plan(sfm, SPECS, options, Gate.parse(()))
-    results = [[] for _ in plan.variants]
-    for i, result in iter_scan(plan):
-        result.thumbs = {}
-        results[i].append(result)
-    dominate(plan.variants, results)
-    records = [
-        variant_record(v, r, [{}] * len(r), plan.gate.thresholds, plan.seed, plan.population)
-        for v, r in zip(plan.variants, results, strict=True)
-    ]
+    # The API's compare, without localisation: the same summary `sfmaudit compare` writes.
+    done = audit(Request(sfm, tuple(SPECS), options, compare=True))
+    plan, records = done.plan, done.summary["variants"]
     rows = []
     for rec in records:
         cams = [c for c in rec["cameras"] if c["scores"]]
