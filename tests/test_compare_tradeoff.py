@@ -2,39 +2,17 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from click.testing import CliRunner
-from conftest import EXAMPLE
-
-from sfmaudit.cli import main
+from conftest import EXAMPLE, run_summary
 
 pytestmark = pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
 
 
 def _compare(tmp_path, *extra) -> dict:
     """compare on the bundled room (interpolation attack, 3 cameras, no re-id)."""
-    out = tmp_path / "r"
-    args = [
-        "compare",
-        str(EXAMPLE),
-        "-o",
-        str(out),
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "-q",
-        "--max-cameras",
-        "3",
-        "--no-reid",
-        "--no-subsets",
-        *extra,
-    ]
-    result = CliRunner().invoke(main, args, catch_exceptions=False)
-    assert result.exit_code == 0, result.output
-    return json.loads((out / "summary.json").read_text())
+    fast = ("--size", "64", "--threads", "1", "-q", "--max-cameras", "3")
+    args = ("compare", EXAMPLE, "-o", tmp_path / "r", *fast, "--no-reid", "--no-subsets")
+    return run_summary(*args, *extra, codes=(0,))
 
 
 def test_every_variant_reports_its_utility_and_release_size(tmp_path):

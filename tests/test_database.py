@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import sqlite3
-import types
 
 import numpy as np
 import pytest
-from conftest import make_map, tree_hash
+from conftest import make_map, map_source, tree_hash
 
 from sfmaudit import database as db
 from sfmaudit.errors import InputError
@@ -28,16 +27,6 @@ CREATE TABLE descriptors (image_id INTEGER PRIMARY KEY NOT NULL, rows INTEGER NO
 CREATE TABLE matches (pair_id INTEGER PRIMARY KEY NOT NULL, rows INTEGER NOT NULL,
   cols INTEGER NOT NULL, data BLOB);
 """
-
-
-def _source(root, database):
-    return types.SimpleNamespace(
-        origin=str(root),
-        model_dir=root / "sparse" / "0",
-        model_format="bin",
-        database=database,
-        images_dir=None,
-    )
 
 
 def _to_colmap3(src, dst):
@@ -62,14 +51,14 @@ def _to_colmap3(src, dst):
 def test_colmap3_and_colmap4_databases_give_the_same_descriptors(tmp_path):
     root = make_map(tmp_path / "m")
     _to_colmap3(root / "database.db", tmp_path / "old.db")
-    new = load_map(_source(root, root / "database.db"), seed=5)
-    old = load_map(_source(root, tmp_path / "old.db"), seed=5)
+    new = load_map(map_source(root), seed=5)
+    old = load_map(map_source(root, database=tmp_path / "old.db"), seed=5)
     np.testing.assert_array_equal(new.descriptors, old.descriptors)
 
 
 def test_each_descriptor_comes_from_an_element_of_its_track_chosen_by_the_seed(tmp_path):
     root = make_map(tmp_path / "m")
-    sfm = load_map(_source(root, root / "database.db"), seed=1)
+    sfm = load_map(map_source(root), seed=1)
     tables = db.read_descriptors(root / "database.db")  # synthetic: db ids equal model ids
     chosen = choose_track_elements(sfm.track_offsets, 1)
     for i in range(0, sfm.num_points, 23):
@@ -77,7 +66,7 @@ def test_each_descriptor_comes_from_an_element_of_its_track_chosen_by_the_seed(t
         assert sfm.track_offsets[i] <= e < sfm.track_offsets[i + 1]
         expected = tables[int(sfm.track_image_ids[e])][sfm.track_point2D_idxs[e]]
         np.testing.assert_array_equal(sfm.descriptors[i], expected)
-    again = load_map(_source(root, root / "database.db"), seed=1)
+    again = load_map(map_source(root), seed=1)
     np.testing.assert_array_equal(sfm.descriptors, again.descriptors)
     # The synthesizer gives all observations of a point one descriptor, so compare the choice.
     assert not np.array_equal(chosen, choose_track_elements(sfm.track_offsets, 2))
@@ -86,7 +75,7 @@ def test_each_descriptor_comes_from_an_element_of_its_track_chosen_by_the_seed(t
 def test_reading_leaves_the_database_bytes_and_folder_untouched(tmp_path):
     root = make_map(tmp_path / "m")
     before = tree_hash(root)
-    load_map(_source(root, root / "database.db"))
+    load_map(map_source(root))
     db.count_rows(root / "database.db", "keypoints")
     assert tree_hash(root) == before
     assert sorted(p.name for p in root.iterdir()) == ["database.db", "sparse"]
@@ -100,7 +89,7 @@ def test_non_sift_descriptors_are_skipped_with_a_note(tmp_path):
     conn.execute("UPDATE descriptors SET type = 1")
     conn.commit()
     conn.close()
-    sfm = load_map(_source(root, path))
+    sfm = load_map(map_source(root, database=path))
     assert sfm.descriptors is None and any("no SIFT descriptors" in n for n in sfm.notes)
 
 

@@ -16,14 +16,13 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import make_map, tree_hash
+from conftest import load, make_map, tree_hash
 
 from sfmaudit import colmap_io
 from sfmaudit.cli import main
 from sfmaudit.colmap_io import ImageArrays, read_images_bin, read_images_txt, read_model
 from sfmaudit.errors import InputError, shorten
-from sfmaudit.sfmmap import load_map, map_facts
-from sfmaudit.source import open_source
+from sfmaudit.sfmmap import map_facts
 
 MAX_LINE = 200
 CAMERA = (1, 2, 320, 240, [300.0, 160.0, 120.0, 0.0])  # the synthetic map's SIMPLE_RADIAL
@@ -108,8 +107,7 @@ def _image_boundaries(data: bytes) -> list[tuple[int, str]]:
 
 def test_readers_agree_with_pycolmap(base):
     rec = pycolmap.Reconstruction(str(base / "sparse/0"))
-    with open_source(str(base), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(base)
     assert set(sfm.images) == set(rec.images)
     for image_id, image in rec.images.items():
         mine = sfm.images[image_id]
@@ -307,8 +305,7 @@ def test_a_camera_that_cannot_project_costs_its_images(root, camera):
     assert facts["attributes"]["photos"] == 0
     (note,) = [n for n in facts["notes"] if "cannot be attacked" in n]
     assert "6 of 6" in note and "camera 1" in note and len(note) < MAX_LINE
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     assert all(im.problem and "camera 1" in im.problem for im in sfm.images.values())
 
 
@@ -331,8 +328,7 @@ def test_one_bad_camera_costs_only_its_images(root):
     (root / "sparse/0/cameras.bin").write_bytes(_cameras_bin([CAMERA, bad]))
     images = read_images_bin(root / "sparse/0/images.bin")
     _edit_images(root, camera_ids=np.r_[2, images.camera_ids[1:]])
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     first = min(sfm.images)
     assert sfm.images[first].problem == "camera 2 has focal length 0"
     assert sfm.photo_path(sfm.images[first]) is None
@@ -346,8 +342,7 @@ def test_a_non_finite_pose_costs_its_image(root):
     quaternions[0] = 0.0
     translations[1, 2] = np.nan
     _edit_images(root, quaternions=quaternions, translations=translations)
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     bad = [sfm.images[i] for i in images.image_ids[:2]]
     assert all(im.problem == "pose is not finite" and im.cam_from_world is None for im in bad)
     assert sum(im.problem is None for im in sfm.images.values()) == 4
@@ -373,8 +368,7 @@ def test_hostile_names_cost_only_their_image(root):
     assert all(len(note) < MAX_LINE and "\n" not in note for note in facts["notes"])
     plain = _info(root)
     assert plain.exit_code == 0 and max(map(len, plain.output.splitlines())) < MAX_LINE
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     for image_id, want in zip(images.image_ids, HOSTILE_NAMES.values(), strict=False):
         image = sfm.images[int(image_id)]
         assert want in image.problem and sfm.photo_path(image) is None
@@ -384,8 +378,7 @@ def test_hostile_names_cost_only_their_image(root):
 def test_a_name_with_control_characters_is_a_legal_file_name_and_is_attacked(root):
     images = read_images_bin(root / "sparse/0/images.bin")
     _edit_images(root, names=[b"two\nlines \x1b[31m.jpg", *images.names[1:]])
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     assert sfm.images[int(images.image_ids[0])].problem is None
     plain = _info(root)  # printed escaped: a name must not steer the terminal
     assert plain.exit_code == 0 and "\x1b" not in plain.output
@@ -464,8 +457,7 @@ def test_text_models_mark_bad_names_and_cameras(tmp_path):
     images.write_bytes(data.replace(b"camera000001_frame000000.png", b"\xff\xfe.png"))
     cameras = root / "sparse/0/cameras.txt"
     cameras.write_text(cameras.read_text().replace("320 240 300", "320 240 nan"))
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     problems = [im.problem for _, im in sorted(sfm.images.items())]
     assert problems[0] == "name is not valid UTF-8"
     assert problems[1:] == ["camera 1 has non-finite parameters"] * 5
@@ -528,7 +520,6 @@ def test_a_bad_name_missing_from_the_database_costs_only_that_image(tmp_path):
     root = make_map(tmp_path / "db", num_points=300, photos=True)
     images = read_images_bin(root / "sparse/0/images.bin")
     _edit_images(root, names=[b"\xff\xfe bad.jpg", *images.names[1:]])
-    with open_source(str(root), None, None) as source:
-        sfm = load_map(source)
+    sfm = load(root)
     assert sfm.descriptors is not None
     assert sfm.images[int(images.image_ids[0])].problem == "name is not valid UTF-8"

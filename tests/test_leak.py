@@ -2,15 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from conftest import make_map
+from conftest import make_map, run_summary
 from test_cascade import build_models
 
-from sfmaudit.cli import main
 from sfmaudit.leak import (
     Candidate,
     best_leak,
@@ -36,9 +32,9 @@ def test_the_photo_itself_leaks_one_and_a_flat_guess_zero():
     target = Target.of(photo)
     refs = reference_candidates(target, mean_colour((photo.reshape(-1, 3) * 255).astype(np.uint8)))
     reference = reference_of(refs)
-    assert relative(score(photo, target), reference) == pytest.approx((1.0, 1.0))
+    assert relative(score(photo, target), reference) == pytest.approx({"ssim": 1.0, "mae": 1.0})
     for ref in refs:
-        ssim, mae = relative(ref.scores, reference)
+        ssim, mae = relative(ref.scores, reference).values()
         assert ssim <= 1e-12 and mae <= 1e-12  # no reference beats the best reference
     leak = best_leak([*refs, Candidate("grey guess", "attack", refs[0].scores)], reference)
     assert leak.ssim == 0 and leak.mae == 0
@@ -51,7 +47,8 @@ def test_a_blurred_photo_leaks_in_between_and_less_as_it_blurs():
     target = Target.of(photo)
     reference = reference_of(reference_candidates(target, None))
     leaks = [
-        relative(score(cv2.GaussianBlur(photo, (0, 0), s), target), reference)[0] for s in (1, 3, 8)
+        relative(score(cv2.GaussianBlur(photo, (0, 0), s), target), reference)["ssim"]
+        for s in (1, 3, 8)
     ]
     assert 0 < leaks[2] < leaks[1] < leaks[0] < 1
 
@@ -83,7 +80,7 @@ def test_best_leak_takes_each_metric_from_its_best_candidate():
     good_ssim = Candidate("a", "attack", score(_photo(5) * 0.5 + 0.25, target))
     other = Candidate("b", "attack", score(np.clip(_photo(5) + 0.3, 0, 1), target))
     leak = best_leak([good_ssim, other], reference)
-    ssims = [relative(c.scores, reference)[0] for c in (good_ssim, other)]
+    ssims = [relative(c.scores, reference)["ssim"] for c in (good_ssim, other)]
     assert leak.ssim == pytest.approx(max(ssims))
 
 
@@ -107,34 +104,10 @@ def compared(tmp_path_factory):
     base = tmp_path_factory.mktemp("leak")
     root = make_map(base / "map", num_points=500, photos=True)
     models = build_models(base / "models", ("z", "zC", "zD", "zDC"), ("coarse",))
-    out = base / "report"
-    args = [
-        "compare",
-        str(root),
-        "-o",
-        str(out),
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "-q",
-        "--models",
-        str(models),
-        "--no-reid",
-        "--strip",
-        "color",
-        "--strip",
-        "sift",
-        "--strip",
-        "color,sift",
-        "--keep",
-        "0.5",
-        "--keep",
-        "0.2",
-    ]
-    result = CliRunner().invoke(main, args, catch_exceptions=False)
-    assert result.exit_code == 0, result.output
-    return json.loads((out / "summary.json").read_text())
+    fast = ("--size", "64", "--threads", "1", "-q", "--models", models, "--no-reid")
+    strips = ("--strip", "color", "--strip", "sift", "--strip", "color,sift")
+    keeps = ("--keep", "0.5", "--keep", "0.2")
+    return run_summary("compare", root, "-o", base / "report", *fast, *strips, *keeps, codes=(0,))
 
 
 def test_removing_attributes_never_raises_a_cameras_leak(compared):

@@ -2,37 +2,23 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from conftest import make_map
-from test_summary_golden import _stable
+from conftest import run_cli, run_summary, stable
 
-from sfmaudit.cli import main
 from sfmaudit.results import reid_metrics
 from sfmaudit.viewpoints import farthest_point_sample, spread_order
 
 
-@pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    """A small map with photos."""
-    return make_map(tmp_path_factory.mktemp("jobs") / "map", num_points=300, photos=True)
-
-
 def _scan(project, out, *extra) -> dict:
     """Scan and return summary.json."""
-    args = ["scan", str(project), "-o", str(out), "--size", "64", "-q", "--no-reid", *extra]
-    result = CliRunner().invoke(main, args, catch_exceptions=False)
-    assert result.exit_code in (0, 1), result.output
-    return json.loads((out / "summary.json").read_text())
+    return run_summary("scan", project, "-o", out, "--size", "64", "-q", "--no-reid", *extra)
 
 
 def test_two_jobs_give_the_same_summary_as_one(project, tmp_path):
     one = _scan(project, tmp_path / "one", "--jobs", "1")
     two = _scan(project, tmp_path / "two", "--jobs", "2")
-    assert _stable(one) == _stable(two)
+    assert stable(one) == stable(two)
     assert one["aggregate"]["scored"] == 6
 
 
@@ -45,8 +31,8 @@ def test_a_spent_time_budget_scans_fewer_cameras_and_says_so(project, tmp_path):
 
 
 def test_time_budget_rejects_what_is_not_a_duration(project, tmp_path):
-    result = CliRunner().invoke(main, ["scan", str(project), "--time-budget", "soon"])
-    assert result.exit_code == 2 and "duration" in result.output
+    run = run_cli("scan", project, "--time-budget", "soon")
+    assert run.code == 2 and "duration" in run.out + run.err
 
 
 def test_spread_order_prefixes_are_the_farthest_point_samples():

@@ -2,23 +2,17 @@
 
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
-from conftest import REPO, make_map
-from test_parallel_and_budget import _stable
+from conftest import REPO, load, run_cli, run_summary, scan_plan, stable
 
 from sfmaudit import cluster
-from sfmaudit.cli import main
 from sfmaudit.errors import InputError
-from sfmaudit.plan import Gate, ScanOptions, build_plan
-from sfmaudit.sfmmap import load_map
-from sfmaudit.source import open_source
+
+pytestmark = pytest.mark.slow  # starts a Ray instance: about 19 s
 
 _FAST = ("--size", "64", "-q", "--max-cameras", "3", "--no-subsets")
 
@@ -34,12 +28,6 @@ def ray():
 
 
 @pytest.fixture(scope="module")
-def project(tmp_path_factory):
-    """A small map with photos."""
-    return make_map(tmp_path_factory.mktemp("ray") / "map", num_points=300, photos=True)
-
-
-@pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """A models folder outside the package (so its bytes are shipped): zDC nets, VisibNet, the
     decoder and reid."""
@@ -48,14 +36,6 @@ def models(tmp_path_factory):
     for name in (*names, "visib_depth.onnx", "decoder.onnx"):
         shutil.copy(REPO / "models" / name, folder / name)
     return folder
-
-
-def _run(*args: str) -> dict:
-    """Run the CLI and return summary.json from its -o folder."""
-    result = CliRunner().invoke(main, list(args), catch_exceptions=False)
-    assert result.exit_code in (0, 1), result.output
-    out = Path(args[args.index("-o") + 1])
-    return json.loads((out / "summary.json").read_text())
 
 
 def _counting_puts(ray, monkeypatch) -> list:
@@ -73,10 +53,9 @@ def _counting_puts(ray, monkeypatch) -> list:
 
 def test_without_the_extra_ray_is_a_one_line_error(project, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails as if not installed
-    args = ["scan", str(project), "-o", str(tmp_path / "r"), "--ray", "auto"]
-    result = CliRunner().invoke(main, args)
-    assert result.exit_code == 2
-    assert result.output.strip().splitlines() == [
+    run = run_cli("scan", project, "-o", tmp_path / "r", "--ray", "auto")
+    assert run.code == 2
+    assert (run.out + run.err).strip().splitlines() == [
         'sfmaudit: error: --ray: Ray is not installed: pip install -e ".[ray]"'
     ]
 
@@ -85,10 +64,10 @@ def test_a_ray_scan_gives_the_summary_of_one_job_and_ships_the_map_once(
     ray, project, models, tmp_path, monkeypatch
 ):
     common = ("scan", str(project), "--models", str(models), *_FAST)
-    local = _run(*common, "-o", str(tmp_path / "local"), "--jobs", "1", "--threads", "1")
+    local = run_summary(*common, "-o", tmp_path / "local", "--jobs", "1", "--threads", "1")
     puts = _counting_puts(ray, monkeypatch)
-    remote = _run(*common, "-o", str(tmp_path / "ray"), "--ray", "auto")
-    assert _stable(remote) == _stable(local)
+    remote = run_summary(*common, "-o", tmp_path / "ray", "--ray", "auto")
+    assert stable(remote) == stable(local)
     assert remote["aggregate"]["scored"] == 3 and remote["attack"] == "cascade"
     assert all(c["leak"]["rank"] for c in remote["cameras"])  # re-identified on the workers
     assert len(puts) == 1  # the map, gallery and models go once, not once per camera
@@ -97,36 +76,32 @@ def test_a_ray_scan_gives_the_summary_of_one_job_and_ships_the_map_once(
 def test_a_ray_compare_with_the_package_models_matches_one_job(ray, project, tmp_path):
     common = ("compare", str(project), "--models", str(REPO / "models"), "--strip", "color")
     common += (*_FAST, "--no-utility", "--no-reid")
-    local = _run(*common, "-o", str(tmp_path / "local"), "--jobs", "1", "--threads", "1")
-    remote = _run(*common, "-o", str(tmp_path / "ray"), "--ray", "auto")
-    assert _stable(remote) == _stable(local)
+    local = run_summary(*common, "-o", tmp_path / "local", "--jobs", "1", "--threads", "1")
+    remote = run_summary(*common, "-o", tmp_path / "ray", "--ray", "auto")
+    assert stable(remote) == stable(local)
     assert [v["aggregate"]["scored"] for v in remote["variants"]] == [3, 3]
 
 
 def test_a_spent_time_budget_stops_a_ray_scan(ray, project, tmp_path):
     out = tmp_path / "tb"
     budget = ("--time-budget", "0.001s", "--ray", "auto")
-    summary = _run("scan", str(project), "-o", str(out), "--size", "64", "-q", "--no-reid", *budget)
+    summary = run_summary("scan", project, "-o", out, "--size", "64", "-q", "--no-reid", *budget)
     assert summary["aggregate"]["cameras"] == 1
     assert any("time budget" in note for note in summary["view_notes"])
 
 
 def test_a_worker_rebuilds_the_plan_once_per_payload(ray, project):
-    options = ScanOptions(size=64, threads=1, reid=False)
-    with open_source(str(project), None, None, progress=False) as source:
-        plan = build_plan(load_map(source), [None], options, Gate.parse(()))
-        first = ray.put(cluster.make_payload(plan, options))
-        plan_a, scratch = cluster._worker_plan(first)
-        assert cluster._worker_plan(first)[0] is plan_a  # cached: no second fetch or rebuild
-        assert [v.name for v in plan_a.views] == [v.name for v in plan.views]
-        plan_b, _ = cluster._worker_plan(ray.put(cluster.make_payload(plan, options)))
+    plan, options = scan_plan(load(project), size=64, threads=1, reid=False)
+    first = ray.put(cluster.make_payload(plan, options))
+    plan_a, scratch = cluster._worker_plan(first)
+    assert cluster._worker_plan(first)[0] is plan_a  # cached: no second fetch or rebuild
+    assert [v.name for v in plan_a.views] == [v.name for v in plan.views]
+    plan_b, _ = cluster._worker_plan(ray.put(cluster.make_payload(plan, options)))
     assert plan_b is not plan_a and not scratch.exists()  # the last scan's scratch is gone
 
 
 def test_a_worker_refuses_installed_models_other_than_the_drivers_in_one_line(ray, project):
-    options = ScanOptions(size=64, threads=1, reid=False)
-    with open_source(str(project), None, None, progress=False) as source:
-        plan = build_plan(load_map(source), [None], options, Gate.parse(()))
+    plan, options = scan_plan(load(project), size=64, threads=1, reid=False)
     other = replace(cluster.make_payload(plan, options), models=cluster.Models("0" * 64, None))
     task = ray.remote(cluster.scan_task).remote((ray.put(other),), 0, None)
     with pytest.raises(InputError, match="same sfmaudit on every node"):

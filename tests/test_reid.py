@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import EXAMPLE, REPO
+from conftest import EXAMPLE, REPO, load
 
 from sfmaudit.cascade import load_manifest, sha256_file
 from sfmaudit.errors import InputError
@@ -28,8 +28,7 @@ from sfmaudit.reid import (
 )
 from sfmaudit.render import Crop
 from sfmaudit.scores import read_bgr
-from sfmaudit.sfmmap import MapImage, SfmMap, load_map
-from sfmaudit.source import open_source
+from sfmaudit.sfmmap import MapImage, SfmMap
 
 MODELS = REPO / "models"
 SIZE = 256  # the side the controls are made at, like a scan's reconstructions
@@ -56,8 +55,7 @@ def net() -> ReidNet:
 @pytest.fixture(scope="module")
 def room(net: ReidNet) -> dict:
     """examples/room: map, gallery of its photos, and each photo's centre crop at SIZE."""
-    with open_source(EXAMPLE, progress=False) as source:
-        sfm = load_map(source)
+    sfm = load(EXAMPLE)
     ids, gallery = embed_map_photos(net, sfm)
     crops = []
     for image_id in ids:

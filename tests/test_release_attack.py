@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+import shutil
+import sqlite3
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import EXAMPLE, make_map
+from conftest import (
+    EXAMPLE,
+    REPO,
+    load,
+    make_map,
+    map_source,
+    run_summary,
+    scan_plan,
+    tree_hash,
+)
 
 from sfmaudit import database as db
 from sfmaudit.keypoints import (
@@ -23,17 +34,8 @@ from sfmaudit.patches import load_decoder_entry, paste_onto
 from sfmaudit.render import Crop
 from sfmaudit.scores import Target, score
 from sfmaudit.sfmmap import load_map
-from sfmaudit.source import open_source
 from sfmaudit.strip import StripSpec, strip
 from sfmaudit.train.keypoints import sample_patches
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load(path: Path):
-    """The map at `path` as `scan` loads it."""
-    with open_source(str(path), progress=False) as source:
-        return load_map(source)
 
 
 def _texture(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
@@ -111,7 +113,7 @@ def synthetic(tmp_path_factory) -> Path:
 
 
 def test_a_database_with_shapes_ships_every_keypoint_of_an_image(synthetic):
-    sfm = _load(synthetic)
+    sfm = load(synthetic)
     if db.keypoint_columns(synthetic / "database.db") not in (4, 6):
         assert sfm.keypoints is None
         pytest.skip("this pycolmap synthesises keypoints without shapes")
@@ -124,7 +126,7 @@ def test_a_database_with_shapes_ships_every_keypoint_of_an_image(synthetic):
 
 
 def test_the_room_ships_keypoint_shapes_and_strip_keypoints_removes_them():
-    sfm = _load(EXAMPLE)
+    sfm = load(EXAMPLE)
     assert sfm.keypoints is not None and sfm.keypoints.db_ids
     image_id = next(iter(sfm.images))
     kp = sfm.keypoints.read(sfm, image_id)
@@ -140,15 +142,68 @@ def test_the_room_ships_keypoint_shapes_and_strip_keypoints_removes_them():
 
 def test_no_database_means_no_keypoints(tmp_path):
     root = make_map(tmp_path / "p", num_points=100, database=False)
-    assert _load(root).keypoints is None
+    assert load(root).keypoints is None
 
 
-def test_database_keypoints_need_shapes(tmp_path):
-    root = make_map(tmp_path / "p", num_points=100)
+def _positions_only(database: Path, image_ids: set[int]) -> None:
+    """Rewrite these images' keypoints as positions only (x, y: 2 columns, no shape)."""
+    conn = sqlite3.connect(database)
+    for image_id, rows, cols, data in conn.execute(
+        "SELECT image_id, rows, cols, data FROM keypoints"
+    ).fetchall():
+        if image_id in image_ids:
+            xy = np.frombuffer(data, np.float32).reshape(rows, cols)[:, :2].copy()
+            conn.execute(
+                "UPDATE keypoints SET cols = 2, data = ? WHERE image_id = ?",
+                (xy.tobytes(), image_id),
+            )
+    conn.commit()
+    conn.close()
+
+
+@pytest.fixture
+def shaped(synthetic: Path, tmp_path: Path) -> tuple[Path, object, int, int]:
+    """A copy of the synthetic map whose database has shapes: (root, map, first, second image)."""
+    root = Path(shutil.copytree(synthetic, tmp_path / "p"))
+    if db.keypoint_columns(root / "database.db") not in (4, 6):
+        pytest.skip("this pycolmap synthesises keypoints without shapes")
+    sfm = load(root)
+    first, second = sorted(sfm.images)[:2]  # synthetic: database ids equal the model's
+    return root, sfm, first, second
+
+
+def test_database_keypoints_need_shapes(shaped):
+    root, sfm, first, second = shaped
     path = root / "database.db"
-    names = {1: "no such image"}
+    _positions_only(path, {second})
+    names = {i: im.name for i, im in sfm.images.items()}
     found = database_keypoints(path, names)
-    assert found is None or not found.db_ids.get(1)
+    assert found is not None and found.db_ids[second] == second  # the database has the image,
+    assert found.read(sfm, second) is None  # but no shape to paste a patch through
+    kept = found.read(sfm, first)
+    assert len(kept) and np.all(np.abs(np.linalg.det(kept.frames)) > 0)
+    assert load(root).keypoints.read(sfm, second) is None  # as `scan` loads it
+
+    # Positions only everywhere (what `strip --strip keypoints` ships): no keypoint store at all,
+    # while the descriptors that localisation needs still load.
+    db.copy_database(path, root / "positions.db", drop_shapes=True)
+    assert db.keypoint_columns(root / "positions.db") == 2
+    assert database_keypoints(root / "positions.db", names) is None
+    shipped = load_map(map_source(root, database=root / "positions.db"))
+    assert shipped.keypoints is None and shipped.descriptors is not None
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="database_keypoints decides from the first non-empty keypoints row only "
+    "(database.keypoint_columns): one positions-only image there hides every other "
+    "image's shapes, and the release setting is skipped for the whole map",
+)
+def test_one_image_without_shapes_does_not_hide_the_others(shaped):
+    root, sfm, first, second = shaped
+    _positions_only(root / "database.db", {first})
+    found = load(root).keypoints
+    assert found is not None and found.read(sfm, second) is not None
 
 
 def test_array_keypoints_without_a_map_image_are_unknown():
@@ -160,19 +215,16 @@ def test_array_keypoints_without_a_map_image_are_unknown():
 
 
 @pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
-def test_the_shipped_decoder_recovers_patch_structure():
+def test_the_shipped_decoder_recovers_patch_structure(tmp_path):
     import cv2
 
     from sfmaudit.patches import PatchDecoder
     from sfmaudit.train.keypoints import extract, sift_extractor
 
     rgb = _texture(480, 640, seed=3)
-    path = Path(__file__).parent / "_decoder_probe.png"
+    path = tmp_path / "decoder_probe.png"
     cv2.imwrite(str(path), rgb[:, :, ::-1])
-    try:
-        kp, desc, photo = extract(path, sift_extractor(2048))
-    finally:
-        path.unlink(missing_ok=True)
+    kp, desc, photo = extract(path, sift_extractor(2048))
     frames = affine_frames(kp)
     true = sample_patches(photo, kp[:, :2], frames).astype(np.float32).mean(-1)
     decoded = PatchDecoder(load_decoder_entry(REPO / "models"))(desc).mean(-1)
@@ -185,17 +237,15 @@ def test_the_shipped_decoder_recovers_patch_structure():
 
 
 def test_strip_keypoints_writes_positions_and_observed_descriptors_only(tmp_path):
-    from conftest import tree_hash
-
     from sfmaudit.strip import write_stripped
 
     before = tree_hash(EXAMPLE)
-    sfm = _load(EXAMPLE)
+    sfm = load(EXAMPLE)
     out = tmp_path / "release"
     write_stripped(sfm, StripSpec.parse(["keypoints"]), out)
     assert tree_hash(EXAMPLE) == before
     assert db.keypoint_columns(out / "database.db") == 2
-    shipped = _load(out)
+    shipped = load(out)
     assert shipped.keypoints is None and shipped.descriptors is not None
     assert np.array_equal(shipped.descriptors, sfm.descriptors)  # localisation still works
     image_id = next(iter(sfm.images))
@@ -208,18 +258,11 @@ def test_strip_keypoints_writes_positions_and_observed_descriptors_only(tmp_path
 
 @pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
 def test_compare_runs_the_release_setting_and_strip_keypoints_removes_it(tmp_path):
-    import json
-
-    from click.testing import CliRunner
-
-    from sfmaudit.cli import main
-
     out = tmp_path / "c"
     args = ["compare", str(EXAMPLE), "--strip", "keypoints", "--max-cameras", "1", "--size", "128"]
     args += ["--jobs", "1", "--no-utility", "--no-reid", "-q", "-o", str(out)]
     args += ["--models", str(REPO / "models")]  # the tests default to no models
-    CliRunner().invoke(main, args, catch_exceptions=False)
-    summary = json.loads((out / "summary.json").read_text())
+    summary = run_summary(*args)
     base, stripped = summary["variants"]
     assert base["release_attacks"] == ["patches zDC+K", "patches zD+K"]
     assert stripped["release_attacks"] == [] and stripped["strip"]["keypoints"] is True
@@ -235,22 +278,19 @@ def test_compare_runs_the_release_setting_and_strip_keypoints_removes_it(tmp_pat
 
 @pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
 def test_no_release_plans_no_patch_attacks_and_no_sift_plans_none_either():
-    from sfmaudit.plan import Gate, ScanOptions, build_plan
-
-    sfm = _load(EXAMPLE)
-    gate = Gate.parse(())
-    opts = ScanOptions(models_dir=REPO / "models", max_cameras=1, reid=False)
+    sfm = load(EXAMPLE)
+    opts = {"models_dir": REPO / "models", "max_cameras": 1, "reid": False}
     specs = [None, StripSpec(sift=True), StripSpec(color=True)]
-    plan = build_plan(sfm, specs, opts, gate)
+    plan, _ = scan_plan(sfm, specs, **opts)
     names = [[p.name for p in v.patches] for v in plan.variants]
     assert names == [["patches zDC+K", "patches zD+K"], [], ["patches zD+K"]]
     assert plan.variants[0].holds(plan.variants[2]) and not plan.variants[1].holds(plan.variants[0])
-    off = build_plan(sfm, specs, replace(opts, release=False), gate)
+    off, _ = scan_plan(sfm, specs, **opts, release=False)
     assert all(not v.patches for v in off.variants)
 
 
 def test_unaligned_keypoints_are_restricted_by_projection_as_aligned_ones_by_index():
-    sfm = _load(EXAMPLE)
+    sfm = load(EXAMPLE)
     image_id = next(iter(sfm.images))
     every = sfm.keypoints.read(sfm, image_id)
     aligned = every.observed(sfm, image_id)
@@ -272,7 +312,6 @@ def test_unaligned_keypoints_are_restricted_by_projection_as_aligned_ones_by_ind
 )
 def test_a_bad_decoder_entry_is_one_line_and_exit_2(tmp_path, entry, message):
     import json
-    import shutil
 
     from click.testing import CliRunner
 
@@ -302,7 +341,7 @@ def test_a_depth_visibnet_runs_once_per_view_for_every_variant():
     cache = SessionCache(1)
     full = load_cascade(manifest, ("z", "D", "C"), cache, visib=True, refine=False)
     depth = load_cascade(manifest, ("z",), cache, visib=True, refine=False)
-    sfm = _load(EXAMPLE)
+    sfm = load(EXAMPLE)
     fm = render_image(sfm, next(iter(sfm.images)), 128)
     first = full.visibility(fm)
     assert depth.visibility(replace(fm, sift=None, rgb=None)) is first  # reused, not rerun

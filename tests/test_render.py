@@ -2,28 +2,15 @@
 
 from __future__ import annotations
 
-import types
-
 import numpy as np
 import pycolmap
 import pytest
-from conftest import make_map
+from conftest import make_map, map_source
 
 from sfmaudit.render import Crop, FeatureMap, project, render, render_image, zbuffer
 from sfmaudit.sfmmap import load_map
 
 MODELS = [m for name, m in pycolmap.CameraModelId.__members__.items() if name != "INVALID"]
-
-
-def _source(root, fmt="bin", database=True, photos=False):
-    """A MapSource-like view of a make_map() folder, without going through source.py."""
-    return types.SimpleNamespace(
-        origin=str(root),
-        model_dir=root / "sparse" / "0",
-        model_format=fmt,
-        database=root / "database.db" if database else None,
-        images_dir=root / "images" if photos else None,
-    )
 
 
 def _distorted(model: pycolmap.CameraModelId) -> pycolmap.Camera:
@@ -80,7 +67,7 @@ def test_zbuffer_keeps_the_nearest_point_per_pixel():
 
 
 def test_render_shows_the_near_point_over_the_far_one(tmp_path):
-    sfm = load_map(_source(make_map(tmp_path / "m")))
+    sfm = load_map(map_source(make_map(tmp_path / "m")))
     image = next(iter(sfm.images.values()))
     camera = sfm.cameras[image.camera_id]
     fm = render(sfm, camera, image.cam_from_world, Crop.center(camera.width, camera.height, 128))
@@ -95,7 +82,7 @@ def test_render_shows_the_near_point_over_the_far_one(tmp_path):
 
 
 def test_channels_follow_the_fixed_layout_and_ranges(tmp_path):
-    sfm = load_map(_source(make_map(tmp_path / "m")))
+    sfm = load_map(map_source(make_map(tmp_path / "m")))
     fm = render_image(sfm, next(iter(sfm.images)), 128)
     x = fm.channels()
     assert x.shape == (132, 128, 128) and x.dtype == np.float32
@@ -112,7 +99,7 @@ def test_channels_follow_the_fixed_layout_and_ranges(tmp_path):
 
 def test_synthetic_map_renders_each_point_at_its_observed_keypoint(tmp_path):
     root = make_map(tmp_path / "m", camera_model=pycolmap.CameraModelId.OPENCV)
-    sfm = load_map(_source(root))
+    sfm = load_map(map_source(root))
     rec = pycolmap.Reconstruction(str(root / "sparse" / "0"))
     for image_id in sfm.images:
         fm = render_image(sfm, image_id, 128)
@@ -129,8 +116,8 @@ def test_synthetic_map_renders_each_point_at_its_observed_keypoint(tmp_path):
 
 
 def test_text_and_binary_models_load_the_same_map(tmp_path):
-    a = load_map(_source(make_map(tmp_path / "b", fmt="bin")))
-    b = load_map(_source(make_map(tmp_path / "t", fmt="txt"), fmt="txt"))
+    a = load_map(map_source(make_map(tmp_path / "b", fmt="bin")))
+    b = load_map(map_source(make_map(tmp_path / "t", fmt="txt"), fmt="txt"))
     np.testing.assert_array_equal(a.point3D_ids, b.point3D_ids)
     np.testing.assert_allclose(a.xyz, b.xyz, rtol=1e-12)
     np.testing.assert_array_equal(a.track_image_ids, b.track_image_ids)
@@ -160,7 +147,7 @@ def test_flipped_crop_mirrors_points_and_photo_alike():
 
 
 def test_keep_removes_points_from_every_layer(tmp_path):
-    sfm = load_map(_source(make_map(tmp_path / "m")))
+    sfm = load_map(map_source(make_map(tmp_path / "m")))
     fm = render_image(sfm, next(iter(sfm.images)), 128)
     mask = np.zeros_like(fm.valid)
     mask[:, :64] = True
@@ -185,7 +172,7 @@ def test_points_folded_into_the_frame_by_distortion_are_dropped(k, far):
 def test_photo_path_never_leaves_the_photo_folder(tmp_path):
     root = make_map(tmp_path / "m", photos=True)
     (tmp_path / "secret.png").write_bytes(b"x")
-    sfm = load_map(_source(root, photos=True))
+    sfm = load_map(map_source(root, photos=True))
     image = next(iter(sfm.images.values()))
     assert sfm.photo_path(image) == (root / "images" / image.name).resolve()
     hostile = type(image)(image.image_id, "../../secret.png", image.camera_id, None)

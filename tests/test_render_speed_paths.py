@@ -13,7 +13,7 @@ import types
 import numpy as np
 import pycolmap
 import pytest
-from conftest import EXAMPLE, make_map
+from conftest import EXAMPLE, make_map, map_source
 
 from sfmaudit import database as db
 from sfmaudit import render as rendering
@@ -229,16 +229,6 @@ def test_pinhole_culling_keeps_close_to_the_window():
     assert landed <= len(positions) < 1.5 * landed  # of 200 k points, half in front
 
 
-def _source(root):
-    return types.SimpleNamespace(
-        origin=str(root),
-        model_dir=root / "sparse" / "0",
-        model_format="bin",
-        database=root / "database.db",
-        images_dir=None,
-    )
-
-
 def old_loader(path, sfm: SfmMap, seed: int) -> np.ndarray:
     """The loader before streaming: every image's table in memory, a loop over images."""
     by_name = db.read_images(path)
@@ -258,13 +248,13 @@ def old_loader(path, sfm: SfmMap, seed: int) -> np.ndarray:
 
 @pytest.mark.parametrize("seed", [0, 3])
 def test_streamed_descriptors_equal_the_old_loader_on_the_example(seed, monkeypatch):
-    expected = old_loader(EXAMPLE / "database.db", load_map(_source(EXAMPLE), seed), seed)
+    expected = old_loader(EXAMPLE / "database.db", load_map(map_source(EXAMPLE), seed), seed)
 
     def refuse(*args, **kwargs):
         raise AssertionError("the loader must not read every table at once")
 
     monkeypatch.setattr(db, "read_descriptors", refuse)
-    sfm = load_map(_source(EXAMPLE), seed=seed)
+    sfm = load_map(map_source(EXAMPLE), seed=seed)
     assert sfm.descriptors is not None and sfm.descriptors.any()
     np.testing.assert_array_equal(sfm.descriptors, expected)
 

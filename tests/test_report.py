@@ -13,11 +13,9 @@ from urllib.parse import unquote, urlparse
 
 import pycolmap
 import pytest
-from click.testing import CliRunner
-from conftest import EXAMPLE, make_map, tree_hash
+from conftest import EXAMPLE, make_map, run_cli, tree_hash
 
 from sfmaudit import report
-from sfmaudit.cli import main
 from sfmaudit.errors import InputError
 from sfmaudit.gate import parse_gate
 from sfmaudit.report import ReportFolder, camera_plot, check_output, junit_xml
@@ -39,6 +37,7 @@ VOID = {
     "wbr",
 }
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+SMALL = ("--size", "64", "--threads", "1", "-q")  # a quick scan of a small map
 
 
 class _Checker(HTMLParser):
@@ -101,12 +100,6 @@ def _hostile_map(root: Path) -> Path:
     return root
 
 
-def _run(*args) -> tuple[int, str, str]:
-    """Run the CLI in-process."""
-    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-    return result.exit_code, result.stdout, result.stderr
-
-
 @pytest.fixture(scope="module")
 def hostile(tmp_path_factory) -> tuple[Path, Path, dict[str, str], str]:
     """A scan report of the hostile map: (map, report folder, map hash before, stdout)."""
@@ -114,7 +107,7 @@ def hostile(tmp_path_factory) -> tuple[Path, Path, dict[str, str], str]:
     root = _hostile_map(base / "map")
     before = tree_hash(root)
     out = base / "report"
-    code, stdout, stderr = _run(
+    code, stdout, stderr = run_cli(
         "scan", root, "-o", out, "--size", "64", "--threads", "1", "--fail-on", "ssim>0.99"
     )
     assert code == 0, stderr
@@ -127,20 +120,8 @@ def compared(tmp_path_factory) -> Path:
     base = tmp_path_factory.mktemp("compared")
     root = make_map(base / "map", num_points=300, photos=True)
     out = base / "report"
-    code, _, stderr = _run(
-        "compare",
-        root,
-        "-o",
-        out,
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "-q",
-        "--strip",
-        "color",
-        "--keep",
-        "0.5",
+    code, _, stderr = run_cli(
+        "compare", root, "-o", out, *SMALL, "--strip", "color", "--keep", "0.5"
     )
     assert code == 0, stderr
     return out
@@ -226,7 +207,7 @@ def test_compare_report_parses(compared):
 @pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
 def test_example_report_has_thumbnails_of_every_kind(tmp_path):
     out = tmp_path / "r"
-    code, _, err = _run(
+    code, _, err = run_cli(
         "scan", EXAMPLE, "-o", out, "--size", "128", "--max-cameras", "2", "--threads", "1", "-q"
     )
     assert code in (0, 1), err
@@ -283,33 +264,17 @@ def test_failed_run_leaves_no_report(tmp_path, monkeypatch):
 
     monkeypatch.setattr("sfmaudit.report.render_html", broken)
     with pytest.raises(RuntimeError):
-        CliRunner().invoke(
-            main,
-            ["scan", str(root), "-o", str(tmp_path / "out"), "--size", "64", "-q"],
-            catch_exceptions=False,
-        )
+        run_cli("scan", root, "-o", tmp_path / "out", "--size", "64", "-q")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]
 
 
 def test_earlier_report_is_replaced_whole(tmp_path):
     root = make_map(tmp_path / "map", num_points=200, photos=True)
     out = tmp_path / "out"
-    args = (
-        "scan",
-        root,
-        "-o",
-        out,
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "-q",
-        "--fail-on",
-        "ssim>0.99",
-    )
-    assert _run(*args)[0] == 0
+    args = ("scan", root, "-o", out, *SMALL, "--fail-on", "ssim>0.99")
+    assert run_cli(*args)[0] == 0
     (out / "thumbs" / "stale.png").write_bytes(b"old")
-    assert _run(*args, "--max-cameras", "2")[0] == 0
+    assert run_cli(*args, "--max-cameras", "2")[0] == 0
     assert not (out / "thumbs" / "stale.png").exists()
     assert len(json.loads((out / "summary.json").read_text())["cameras"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map", "out"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import types
 import xml.etree.ElementTree as ET
 from dataclasses import replace
 from pathlib import Path
@@ -12,11 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from conftest import EXAMPLE, make_map, tree_hash
+from conftest import EXAMPLE, REPO, make_map, map_source, run_cli, tree_hash
+from jsonschema.validators import validator_for
 from test_cascade import build_models
 
-from sfmaudit.cli import main
 from sfmaudit.gate import (
     DEFAULT_FAIL_ON,
     Aggregate,
@@ -42,56 +40,21 @@ from sfmaudit.viewpoints import (
 needs_example = pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
 
 # The JSON Schema of summary.json, as published under docs/; checked by _validate.
-SUMMARY_SCHEMA = json.loads(
-    (Path(__file__).parents[1] / "docs" / "summary.schema.json").read_text(encoding="utf-8")
-)
-SCAN_SCHEMA = {"$ref": "#/$defs/scan"}
-COMPARE_SCHEMA = {"$ref": "#/$defs/compare"}
-_TYPES = {
-    "object": dict,
-    "array": list,
-    "string": str,
-    "boolean": bool,
-    "null": type(None),
-    "integer": int,
-    "number": (int, float),
-}
+SUMMARY_SCHEMA = json.loads((REPO / "docs" / "summary.schema.json").read_text(encoding="utf-8"))
+SCHEMA_VALIDATOR = validator_for(SUMMARY_SCHEMA)  # the draft its $schema names (2020-12)
 
 
-def _validate(value, schema: dict, where: str = "$") -> None:
-    """JSON Schema subset: local $ref, allOf, type, enum, required, properties, items, minimum."""
-    if "$ref" in schema:
-        name = schema["$ref"].removeprefix("#/$defs/")
-        _validate(value, SUMMARY_SCHEMA["$defs"][name], where)
-    for sub in schema.get("allOf", []):
-        _validate(value, sub, where)
-    if "type" in schema:
-        kinds = [schema["type"]] if isinstance(schema["type"], str) else schema["type"]
-        ok = any(
-            isinstance(value, _TYPES[k])
-            and not (k in ("integer", "number") and isinstance(value, bool))
-            for k in kinds
-        )
-        assert ok, f"{where}: {value!r} is not {kinds}"
-    if "enum" in schema:
-        assert value in schema["enum"], f"{where}: {value!r} not in {schema['enum']}"
-    if isinstance(value, dict):
-        for key in schema.get("required", []):
-            assert key in value, f"{where}: missing {key!r}"
-        for key, sub in schema.get("properties", {}).items():
-            if key in value:
-                _validate(value[key], sub, f"{where}.{key}")
-    if isinstance(value, list) and "items" in schema:
-        for i, item in enumerate(value):
-            _validate(item, schema["items"], f"{where}[{i}]")
-    if "minimum" in schema and isinstance(value, int | float):
-        assert value >= schema["minimum"], f"{where}: {value} < {schema['minimum']}"
+def _validate(summary: dict, kind: str) -> None:
+    """`summary` is valid summary.json (the schema's oneOf) and, in detail, a `kind` one."""
+    as_kind = {k: v for k, v in SUMMARY_SCHEMA.items() if k != "oneOf"}
+    as_kind["$ref"] = f"#/$defs/{kind}"
+    for schema in (as_kind, SUMMARY_SCHEMA):
+        errors = sorted(SCHEMA_VALIDATOR(schema).iter_errors(summary), key=lambda e: e.json_path)
+        assert not errors, "\n".join(f"{e.json_path}: {e.message}" for e in errors[:10])
 
 
-def _run(*args: str) -> types.SimpleNamespace:
-    """Invoke the CLI in-process; returns exit code, stdout and stderr."""
-    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-    return types.SimpleNamespace(code=result.exit_code, out=result.stdout, err=result.stderr)
+def test_the_summary_schema_is_a_valid_json_schema():
+    SCHEMA_VALIDATOR.check_schema(SUMMARY_SCHEMA)
 
 
 @pytest.fixture(scope="module")
@@ -216,19 +179,8 @@ def test_dense_targets_find_the_dense_blob():
     assert np.linalg.norm(normal) == pytest.approx(1)
 
 
-def _source(root: Path, photos: bool):
-    """A MapSource-like view of a make_map() folder."""
-    return types.SimpleNamespace(
-        origin=str(root),
-        model_dir=root / "sparse" / "0",
-        model_format="bin",
-        database=root / "database.db",
-        images_dir=root / "images" if photos else None,
-    )
-
-
 def test_plan_views_registered_with_photos(project):
-    sfm = load_map(_source(project, photos=True))
+    sfm = load_map(map_source(project, photos=True))
     views, notes = plan_views(sfm, None, 8, seed=0, size=128)
     assert [v.kind for v in views] == ["registered"] * 6 and notes == []
     assert all(v.photo is not None for v in views)
@@ -238,7 +190,7 @@ def test_plan_views_registered_with_photos(project):
 
 
 def test_virtual_views_when_photos_are_missing(project):
-    sfm = load_map(_source(project, photos=False))
+    sfm = load_map(map_source(project, photos=False))
     views, notes = plan_views(sfm, None, 4, seed=0, size=128)
     virtual = [v for v in views if v.kind == "virtual"]
     assert len(virtual) == 4 and len(views) == 10
@@ -254,7 +206,7 @@ def test_virtual_views_when_photos_are_missing(project):
 
 
 def test_virtual_views_when_poses_are_stripped(project):
-    sfm = load_map(_source(project, photos=True))
+    sfm = load_map(map_source(project, photos=True))
     images = {i: replace(im, cam_from_world=None) for i, im in sfm.images.items()}
     stripped = replace(sfm, images=images)
     views, notes = plan_views(stripped, None, 3, seed=0, size=128)
@@ -267,7 +219,7 @@ def test_virtual_views_when_poses_are_stripped(project):
 
 
 def test_view_describe_reports_the_camera_centre(project):
-    sfm = load_map(_source(project, photos=True))
+    sfm = load_map(map_source(project, photos=True))
     image = sfm.images[min(sfm.images)]
     view = View(0, image.name, "registered", sfm.cameras[image.camera_id], image.cam_from_world)
     centre = np.array(view.describe()["centre"])
@@ -282,10 +234,10 @@ def test_view_describe_reports_the_camera_centre(project):
 def test_scan_pass_fail_and_schema(project, tmp_path):
     before = tree_hash(project)
     out = tmp_path / "report"
-    passed = _run("scan", project, "-o", out, *FAST, "--fail-on", "ssim>0.99")
+    passed = run_cli("scan", project, "-o", out, *FAST, "--fail-on", "ssim>0.99")
     assert passed.code == 0, passed.err
     summary = json.loads((out / "summary.json").read_text())
-    _validate(summary, SCAN_SCHEMA)
+    _validate(summary, "scan")
     assert summary["verdict"] == "pass" and summary["exit_code"] == 0
     assert summary["attack"] == "interpolation" and "manifest.json" in summary["fallback_reason"]
     assert summary["aggregate"]["scored"] == 6 and len(summary["cameras"]) == 6
@@ -293,7 +245,7 @@ def test_scan_pass_fail_and_schema(project, tmp_path):
     assert "--fail-on 'ssim>0.99'" in summary["command"]  # shell-quoted, as typed
     assert "WARNING" in passed.err and "INTERPOLATION" in passed.err  # loud even with -q
 
-    failed = _run("scan", project, "-o", out, *FAST, "--fail-on", "mae<1")
+    failed = run_cli("scan", project, "-o", out, *FAST, "--fail-on", "mae<1")
     assert failed.code == 1
     summary = json.loads((out / "summary.json").read_text())
     assert summary["verdict"] == "leak" and summary["triggered"][0].startswith("mean_mae<1 (")
@@ -303,22 +255,12 @@ def test_scan_pass_fail_and_schema(project, tmp_path):
     assert tree_hash(project) == before
 
 
+TWO_CAMERAS = ("--size", "64", "--threads", "1", "--max-cameras", "2")
+
+
 def test_scan_json_to_stdout(project, tmp_path):
-    run = _run(
-        "scan",
-        project,
-        "-o",
-        tmp_path / "r",
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "--json",
-        "--max-cameras",
-        "2",
-        "--fail-on",
-        "ssim>0.99",
-    )
+    out = tmp_path / "r"
+    run = run_cli("scan", project, "-o", out, *TWO_CAMERAS, "--json", "--fail-on", "ssim>0.99")
     assert run.code == 0, run.err
     printed = json.loads(run.out)
     assert printed == json.loads((tmp_path / "r" / "summary.json").read_text())
@@ -326,45 +268,20 @@ def test_scan_json_to_stdout(project, tmp_path):
 
 
 def test_scan_human_output(project, tmp_path):
-    run = _run(
-        "scan",
-        project,
-        "-o",
-        tmp_path / "r",
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "--max-cameras",
-        "2",
-        "--fail-on",
-        "mae<1",
-    )
+    run = run_cli("scan", project, "-o", tmp_path / "r", *TWO_CAMERAS, "--fail-on", "mae<1")
     assert run.code == 1
     assert "LEAK" in run.out and "most leaking cameras" in run.out
     assert "report.html" in run.out
-    quiet = _run(
-        "scan",
-        project,
-        "-o",
-        tmp_path / "r",
-        "--size",
-        "64",
-        "--threads",
-        "1",
-        "-q",
-        "--max-cameras",
-        "2",
-    )
+    quiet = run_cli("scan", project, "-o", tmp_path / "r", *TWO_CAMERAS, "-q")
     assert quiet.out.count("\n") == 1 and quiet.out.startswith("sfmaudit: PASS")
 
 
 def test_junit_one_case_per_camera(project, tmp_path):
     out = tmp_path / "r"
-    assert _run("scan", project, "-o", out, *FAST, "--fail-on", "ssim>0.99").code == 0
+    assert run_cli("scan", project, "-o", out, *FAST, "--fail-on", "ssim>0.99").code == 0
     first = json.loads((out / "summary.json").read_text())["cameras"]
     threshold = sorted(c["scores"]["ssim"] for c in first)[3]
-    run = _run("scan", project, "-o", out, *FAST, "--fail-on", f"worst_ssim>={threshold}")
+    run = run_cli("scan", project, "-o", out, *FAST, "--fail-on", f"worst_ssim>={threshold}")
     assert run.code == 1
     root = ET.parse(out / "junit.xml").getroot()
     assert root.tag == "testsuites"
@@ -383,7 +300,7 @@ def test_junit_one_case_per_camera(project, tmp_path):
 def test_scan_without_photos_reports_virtual_views_and_exits_2(tmp_path):
     root = make_map(tmp_path / "np", num_points=300, photos=False)
     out = tmp_path / "r"
-    run = _run("scan", root, "-o", out, *FAST, "--virtual", "3")
+    run = run_cli("scan", root, "-o", out, *FAST, "--virtual", "3")
     assert run.code == 2
     assert "no viewpoint had a photo" in run.err
     summary = json.loads((out / "summary.json").read_text())
@@ -409,22 +326,22 @@ def test_scan_without_photos_reports_virtual_views_and_exits_2(tmp_path):
     ],
 )
 def test_scan_usage_errors_exit_2(project, tmp_path, args, message):
-    run = _run("scan", project, "-o", tmp_path / "r", *FAST, *args)
+    run = run_cli("scan", project, "-o", tmp_path / "r", *FAST, *args)
     assert run.code == 2
     assert message in run.err
     assert not (tmp_path / "r").exists()
 
 
 def test_scan_input_errors_exit_2(project, tmp_path):
-    missing = _run("scan", tmp_path / "nothing", "-o", tmp_path / "r", *FAST)
+    missing = run_cli("scan", tmp_path / "nothing", "-o", tmp_path / "r", *FAST)
     assert missing.code == 2 and "sfmaudit: error:" in missing.err
-    inside = _run("scan", project, "-o", project / "sparse" / "report", *FAST)
+    inside = run_cli("scan", project, "-o", project / "sparse" / "report", *FAST)
     assert inside.code == 2 and "inside the input map" in inside.err
     assert not (project / "sparse" / "report").exists()
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
-    clash = _run("scan", project, "-o", foreign, *FAST)
+    clash = run_cli("scan", project, "-o", foreign, *FAST)
     assert clash.code == 2 and "not an sfmaudit report" in clash.err
     assert (foreign / "notes.txt").read_text() == "mine"
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left
@@ -433,7 +350,7 @@ def test_scan_input_errors_exit_2(project, tmp_path):
 def test_scan_with_cascade_models(project, tmp_path):
     models = build_models(tmp_path / "models", ("zDC",))
     out = tmp_path / "r"
-    run = _run("scan", project, "-o", out, "--models", models, *FAST, "--fail-on", "ssim>0.99")
+    run = run_cli("scan", project, "-o", out, "--models", models, *FAST, "--fail-on", "ssim>0.99")
     assert run.code == 0, run.err
     assert "WARNING" not in run.err
     summary = json.loads((out / "summary.json").read_text())
@@ -442,7 +359,7 @@ def test_scan_with_cascade_models(project, tmp_path):
     assert {m["net"] for m in summary["models"]} == {"visib", "coarse", "refine"}
     timing = summary["cameras"][0]["timing_s"]
     assert {"render_s", "visib_s", "coarse_s", "refine_s", "score_s"} <= set(timing)
-    coarse = _run(
+    coarse = run_cli(
         "scan",
         project,
         "-o",
@@ -461,14 +378,14 @@ def test_scan_with_cascade_models(project, tmp_path):
     assert summary["refine"] is False and summary["visibility"] == "none"
     assert all(c["points"] == c["visible_points"] for c in summary["cameras"])
     (models / "coarse_zDC.onnx").write_bytes(b"tampered")
-    tampered = _run("scan", project, "-o", out, "--models", models, *FAST)
+    tampered = run_cli("scan", project, "-o", out, "--models", models, *FAST)
     assert tampered.code == 2 and "sha256 mismatch" in tampered.err
 
 
 def test_scan_strip_option_changes_the_variant(project, tmp_path):
     out = tmp_path / "r"
     assert (
-        _run(
+        run_cli(
             "scan",
             project,
             "-o",
@@ -495,7 +412,7 @@ def test_scan_strip_option_changes_the_variant(project, tmp_path):
 def test_compare_variants_same_cameras(project, tmp_path):
     before = tree_hash(project)
     out = tmp_path / "cmp"
-    run = _run(
+    run = run_cli(
         "compare",
         project,
         "-o",
@@ -512,7 +429,7 @@ def test_compare_variants_same_cameras(project, tmp_path):
     )
     assert run.code == 0, run.err
     summary = json.loads((out / "summary.json").read_text())
-    _validate(summary, COMPARE_SCHEMA)
+    _validate(summary, "compare")
     labels = [v["label"] for v in summary["variants"]]
     assert labels == ["unstripped", "no color", "no color, no sift", "keep 25%"]
     assert [v["variant"] for v in summary["variants"]] == ["zDC", "zD", "z", "zDC"]
@@ -540,9 +457,9 @@ def test_compare_variants_same_cameras(project, tmp_path):
 
 
 def test_compare_needs_a_variant(project, tmp_path):
-    run = _run("compare", project, "-o", tmp_path / "r", *FAST)
+    run = run_cli("compare", project, "-o", tmp_path / "r", *FAST)
     assert run.code == 2 and "nothing to compare" in run.err
-    bad = _run("compare", project, "-o", tmp_path / "r", *FAST, "--keep", "1.5")
+    bad = run_cli("compare", project, "-o", tmp_path / "r", *FAST, "--keep", "1.5")
     assert bad.code == 2
 
 
@@ -553,12 +470,12 @@ def test_compare_needs_a_variant(project, tmp_path):
 def test_example_scan_end_to_end(tmp_path):
     before = tree_hash(EXAMPLE)
     out = tmp_path / "room"
-    run = _run(
+    run = run_cli(
         "scan", EXAMPLE, "-o", out, "--size", "256", "--max-cameras", "4", "--threads", "1", "-q"
     )
     assert run.code in (0, 1), run.err
     summary = json.loads((out / "summary.json").read_text())
-    _validate(summary, SCAN_SCHEMA)
+    _validate(summary, "scan")
     assert summary["gate"]["defaults"] and summary["exit_code"] == run.code
     assert summary["aggregate"]["scored"] == 4
     for cam in summary["cameras"]:
@@ -571,7 +488,7 @@ def test_example_scan_end_to_end(tmp_path):
 def test_example_compare_end_to_end(tmp_path):
     before = tree_hash(EXAMPLE)
     out = tmp_path / "room"
-    run = _run(
+    run = run_cli(
         "compare",
         EXAMPLE,
         "-o",
@@ -592,7 +509,7 @@ def test_example_compare_end_to_end(tmp_path):
     )
     assert run.code == 0, run.err
     summary = json.loads((out / "summary.json").read_text())
-    _validate(summary, COMPARE_SCHEMA)
+    _validate(summary, "compare")
     assert len(summary["variants"]) == 4 and len(summary["ranking"]) == 3
     assert (out / "report.html").is_file()
     assert tree_hash(EXAMPLE) == before
@@ -603,7 +520,7 @@ def test_unusable_photo_leaves_that_camera_unscored(tmp_path):
     victim = sorted((root / "images").iterdir())[0]
     cv2.imwrite(str(victim), np.zeros((50, 200, 3), np.uint8))  # wrong aspect for 320x240
     out = tmp_path / "r"
-    run = _run("scan", root, "-o", out, *FAST, "--fail-on", "ssim>0.99", "--virtual", "0")
+    run = run_cli("scan", root, "-o", out, *FAST, "--fail-on", "ssim>0.99", "--virtual", "0")
     assert run.code == 0, run.err
     cams = {c["name"]: c for c in json.loads((out / "summary.json").read_text())["cameras"]}
     assert cams[victim.name]["scores"] is None
@@ -613,7 +530,7 @@ def test_unusable_photo_leaves_that_camera_unscored(tmp_path):
 
 def test_attrs_limit_what_the_interpolation_attack_sees(project, tmp_path):
     out = tmp_path / "r"
-    run = _run("scan", project, "-o", out, *FAST, "--attrs", "z,D", "--fail-on", "ssim>0.99")
+    run = run_cli("scan", project, "-o", out, *FAST, "--attrs", "z,D", "--fail-on", "ssim>0.99")
     assert run.code == 0, run.err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["variant"] == "zD" and summary["attack"] == "interpolation"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import shutil
 import socket
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import pycolmap
 import pytest
+from conftest import tree_hash
 
 from sfmaudit.errors import InputError
 from sfmaudit.source import Limits, find_model_dir, open_source
@@ -63,12 +63,6 @@ def make_project(template: dict[str, Path], root: Path) -> Path:
     (root / "images").mkdir()
     (root / "images" / "a.jpg").write_bytes(b"\xff\xd8")
     return root
-
-
-def hash_tree(root: Path) -> dict[str, str]:
-    """sha256 of every file under root (or of root itself if it is a file)."""
-    files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
-    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
 def assert_readable(src_model: Path) -> None:
@@ -600,10 +594,10 @@ def test_url_serving_non_archive_is_refused(server):
 
 def test_input_folder_unchanged(template, tmp_path):
     root = make_project(template, tmp_path / "proj")
-    before = hash_tree(root)
+    before = tree_hash(root)
     with open_source(root) as src:
         assert_readable(src.model_dir)
-    assert hash_tree(root) == before
+    assert tree_hash(root) == before
 
 
 @pytest.mark.parametrize("kind", ["zip", "tar"])
@@ -615,7 +609,7 @@ def test_input_archive_and_its_folder_unchanged(template, tmp_path, kind):
         if kind == "zip"
         else tar_of(proj, tmp_path / "in" / "m.tar.gz", "w:gz")
     )
-    before = hash_tree(tmp_path / "in")
+    before = tree_hash(tmp_path / "in")
     with open_source(archive) as src:
         assert_readable(src.model_dir)
-    assert hash_tree(tmp_path / "in") == before
+    assert tree_hash(tmp_path / "in") == before

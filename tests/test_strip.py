@@ -6,18 +6,11 @@ import numpy as np
 import pycolmap
 import pytest
 from click.testing import CliRunner
-from conftest import make_map, tree_hash
+from conftest import load, make_map, tree_hash
 
 from sfmaudit import database as db
 from sfmaudit.cli import main
-from sfmaudit.sfmmap import load_map
-from sfmaudit.source import open_source
 from sfmaudit.strip import StripSpec, strip, subsample
-
-
-def _load(path):
-    with open_source(path, progress=False) as source:
-        return load_map(source)
 
 
 def test_strip_spec_parses_and_composes_items():
@@ -36,7 +29,7 @@ def test_subsample_is_seeded_and_exact():
 
 
 def test_strip_in_memory_removes_attributes_and_keeps_tracks_consistent(tmp_path):
-    sfm = _load(make_map(tmp_path / "m"))
+    sfm = load(make_map(tmp_path / "m"))
     out = strip(sfm, StripSpec(color=True, keep=0.5, seed=1))
     assert out.rgb is None and out.descriptors is not None and sfm.rgb is not None
     assert out.num_points == round(0.5 * sfm.num_points)
@@ -64,11 +57,11 @@ def test_strip_command_writes_a_model_that_reads_back_as_kept(tmp_path, fmt):
     assert result.exit_code == 0, result.output
     assert tree_hash(src) == before
     rec = pycolmap.Reconstruction(str(out))
-    original = _load(src)
+    original = load(src)
     kept = strip(original, StripSpec(color=True, sift=True, keep=0.5))
     assert sorted(rec.points3D.keys()) == sorted(kept.point3D_ids.tolist())
     assert (out / f"points3D.{fmt}").is_file()
-    again = _load(out)
+    again = load(out)
     assert again.rgb is None and again.descriptors is None
     np.testing.assert_allclose(again.xyz, kept.xyz)
     assert db.count_rows(out / "database.db", "descriptors") == 0
@@ -80,7 +73,7 @@ def test_strip_keeps_descriptors_when_only_colour_goes(tmp_path):
     out = tmp_path / "release"
     result = CliRunner().invoke(main, ["strip", str(src), str(out), "--strip", "color"])
     assert result.exit_code == 0, result.output
-    again, original = _load(out), _load(src)
+    again, original = load(out), load(src)
     assert again.rgb is None
     np.testing.assert_array_equal(again.descriptors, original.descriptors)
 
@@ -110,8 +103,7 @@ def test_a_subsample_ships_no_descriptor_of_the_keypoints_it_dropped(tmp_path):
     out = tmp_path / "out"
     result = CliRunner().invoke(main, ["strip", str(root), str(out), "--keep", "0.25"])
     assert result.exit_code == 0, result.output
-    with open_source(str(out)) as source:
-        kept = load_map(source)
+    kept = load(out)
     pairs = zip(kept.track_image_ids, kept.track_point2D_idxs, strict=True)
     observed = {(int(i), int(k)) for i, k in pairs}
     names = {im.name: i for i, im in kept.images.items()}

@@ -13,13 +13,12 @@ import os
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
-from conftest import EXAMPLE
+from conftest import EXAMPLE, REPO, run_summary, stable
 
-from sfmaudit.cli import main
+pytestmark = pytest.mark.slow  # two scans of the room with the shipped nets: about 18 s
 
 GOLDEN = Path(__file__).parent / "data"
-MODELS = Path(__file__).parents[1] / "models"  # the shipped cascade, not the suite's default
+MODELS = REPO / "models"  # the shipped cascade, not the suite's default
 RUNS = {
     "scan": ["scan", "--size", "128", "--max-cameras", "4"],
     "compare": [
@@ -36,26 +35,6 @@ RUNS = {
         "0.5",
     ],
 }
-_VOLATILE = {
-    "created_utc",
-    "timing_s",
-    "command",
-    "versions",
-    "source",
-    "next_step",  # holds the map's path
-    "seconds",
-    "seconds_per_query",
-    "extract_seconds_per_query",
-}
-
-
-def _stable(value):
-    """The summary without what changes from run to run (times, versions, paths)."""
-    if isinstance(value, dict):
-        return {k: _stable(v) for k, v in value.items() if k not in _VOLATILE}
-    if isinstance(value, list):
-        return [_stable(v) for v in value]
-    return value
 
 
 def _close(a, b, path="") -> list[str]:
@@ -87,9 +66,7 @@ def test_room_summary_matches_the_recorded_one(command, tmp_path):
         str(MODELS),
     ]
     args += RUNS[command][1:]
-    result = CliRunner().invoke(main, args)
-    assert result.exit_code in (0, 1), result.output
-    summary = _stable(json.loads((tmp_path / "r" / "summary.json").read_text()))
+    summary = stable(run_summary(*args))
     golden = GOLDEN / f"golden_{command}_room.json"
     if os.environ.get("SFMAUDIT_UPDATE_GOLDEN"):
         golden.write_text(json.dumps(summary, indent=1) + "\n")

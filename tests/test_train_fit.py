@@ -40,6 +40,8 @@ from sfmaudit.train.nets import (
 )
 from sfmaudit.train.samples import draw_batch
 
+pytestmark = pytest.mark.slow  # trains and exports tiny nets: about 85 s
+
 FULL_ATTRS = ("z", "D", "C")
 TINY = {"size": 64, "width": 1 / 16, "batch": 4, "val_every": 4, "ckpt_every": 4, "val_images": 2}
 
