@@ -38,8 +38,9 @@ from quality import (  # noqa: E402  (also puts the repo on sys.path)
     table,
 )
 
-from sfmaudit.cascade import Manifest, SessionCache, load_manifest, variant_key  # noqa: E402
+from sfmaudit.cascade import variant_key  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
+from sfmaudit.models import Manifest, SessionCache, load_manifest  # noqa: E402
 from sfmaudit.train.scene import load_scene  # noqa: E402
 
 FULL = VARIANTS[-1]

@@ -35,7 +35,7 @@ from onnx import helper, numpy_helper  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfmaudit.cascade import load_manifest  # noqa: E402
+from sfmaudit.models import load_manifest  # noqa: E402
 from sfmaudit.train.nets import VARIANTS  # noqa: E402
 
 SIZES = ((192, 256), (384, 512))

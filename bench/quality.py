@@ -40,7 +40,8 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfmaudit.attack import VISIB_THRESHOLD, Attack, make_attack  # noqa: E402
+from sfmaudit.attack import VISIB_THRESHOLD, make_attack  # noqa: E402
+from sfmaudit.attack import CascadeAttack as Attack  # noqa: E402
 from sfmaudit.cascade import variant_key  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.gate import aggregate, finite  # noqa: E402

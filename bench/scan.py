@@ -32,7 +32,8 @@ import pycolmap  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfmaudit.attack import Attack, make_attack  # noqa: E402
+from sfmaudit.attack import CascadeAttack as Attack  # noqa: E402
+from sfmaudit.attack import make_attack  # noqa: E402
 from sfmaudit.models import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.scan import load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import MapImage, SfmMap, load_map  # noqa: E402

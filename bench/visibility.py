@@ -44,7 +44,7 @@ from quality import (  # noqa: E402  (also puts the repo on sys.path)
     visib_rates,
 )
 
-from sfmaudit.attack import Attack  # noqa: E402
+from sfmaudit.attack import CascadeAttack  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.render import FeatureMap  # noqa: E402
 from sfmaudit.train.samples import SampleSpec, visibility_labels  # noqa: E402
@@ -55,7 +55,8 @@ FRACTIONS = (0.6, 1.0)
 
 
 @dataclass
-class KernelAttack(Attack):
+@dataclass
+class KernelAttack(CascadeAttack):
     """`scan`'s attack with VisibSparse at another neighbourhood (0: no visibility step)."""
 
     kernel: int = 3
@@ -76,7 +77,7 @@ def _labelled(cases, size: int) -> list:
     ]
 
 
-def _rates(attack: Attack, labelled: list) -> dict:
+def _rates(attack: CascadeAttack, labelled: list) -> dict:
     """Table 2's rates of one visibility step on labelled feature maps."""
     counts = np.zeros(len(COUNT_KEYS), np.int64)
     for fm, labels in labelled:
@@ -105,7 +106,7 @@ def measure(
     )
     if base is None:
         raise InputError(models_dir / "manifest.json", note)
-    steps: list[tuple[str, Attack]] = []
+    steps: list[tuple[str, CascadeAttack]] = []
     for k in (0, *kernels):
         visibility = "sparse" if k else "none"
         name = f"VisibSparse {k}×{k}" if k else "none"

@@ -34,7 +34,8 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sfmaudit.attack import Attack, make_attack  # noqa: E402
+from sfmaudit.attack import CascadeAttack as Attack  # noqa: E402
+from sfmaudit.attack import make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.patches import PatchAttack, PatchDecoder, load_decoder_entry  # noqa: E402
@@ -187,7 +188,7 @@ def make_gallery(
                 patches=patches,
             )
             keys = [depth_sift.key, full.key] + [p.key for p in patches]
-            shown = [memo[(1.0, k)] for k in keys]
+            shown = [memo[((), k)] for k in keys]  # content (): the map as it is
             panels = [result.thumbs["points"]]
             panels += [image_thumb(image, size) for image, _ in shown]
             panels.append(result.thumbs["photo"])

@@ -329,9 +329,11 @@ def read_image_features(path: Path, image_id: int) -> tuple[np.ndarray | None, n
 
 
 def keypoint_columns(path: Path) -> int:
-    """Columns of the first non-empty keypoints row (2: x, y; 4 or 6: with shape), 0 if none."""
+    """The most columns any non-empty keypoints row has (2: x, y; 4 or 6: with shape), 0 if
+    none: one image stored without shapes must not hide the shapes of all the others (each
+    image's own rows are checked when it is read)."""
     with connect_readonly(path) as conn:
         if "keypoints" not in _tables(conn):
             return 0
-        row = conn.execute("SELECT cols FROM keypoints WHERE rows > 0 LIMIT 1").fetchone()
+        row = conn.execute("SELECT MAX(cols) FROM keypoints WHERE rows > 0").fetchone()
     return int(row[0]) if row and row[0] is not None else 0

@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import database as db
 from .errors import InputError
+from .features import FeatureStore, as_store
 
 SUPPORT = 12.0  # patch side in keypoint scales: SIFT's 4×4 bins of 3 scales each
 PATCH = 12  # decoded patch samples per side
@@ -162,32 +162,35 @@ def camera_keypoints(
 
 
 @dataclass(frozen=True)
-class DatabaseKeypoints:
-    """Where the release's keypoint shapes are: a COLMAP database, read one image at a time.
+class StoreKeypoints:
+    """Where the release's keypoint shapes are: a feature store, read one image at a time.
 
     `observed_only`: only keypoints that the map's tracks observe (a subsampled release ships
-    no others); otherwise every keypoint the database holds, matched or not.
+    no others); otherwise every keypoint the store holds, matched or not.
     """
 
-    database: Path
-    db_ids: dict[int, int]  # map image_id -> database image_id
+    store: FeatureStore
+    db_ids: dict[int, int]  # map image_id -> the store's image id
     observed_only: bool = False
 
     def read(self, sfm, image_id: int) -> CameraKeypoints | None:
-        """The keypoints of map image `image_id`, or None when the database has none."""
+        """The keypoints of map image `image_id`, or None when the store has none."""
         db_id = self.db_ids.get(image_id)
         if db_id is None:
             return None
-        kp, desc = db.read_image_features(self.database, db_id)
+        kp, desc = self.store.image_features(db_id)
         if kp is None or desc is None or kp.shape[1] < 4 or not len(kp):
             return None
         if len(kp) != len(desc):
             raise InputError(
-                self.database,
+                self.store.path,
                 f"image_id {db_id} has {len(kp)} keypoints but {len(desc)} descriptors",
             )
         found = camera_keypoints(kp, desc)
         return found.observed(sfm, image_id) if self.observed_only else found
+
+
+DatabaseKeypoints = StoreKeypoints  # its name before feature stores
 
 
 @dataclass(frozen=True)
@@ -220,13 +223,20 @@ def near_observations(xy: np.ndarray, sfm, image_id: int) -> np.ndarray:
     return np.isfinite(dist)
 
 
-def database_keypoints(database: Path, names: dict[int, str]) -> DatabaseKeypoints | None:
-    """The database's keypoint shapes, if it stores any (4 or 6 columns), else None."""
-    if db.keypoint_columns(database) not in (4, 6):
+def store_keypoints(store: FeatureStore, names: dict[int, str]) -> StoreKeypoints | None:
+    """The store's keypoint shapes of the images `names` (map id -> name), None if it has none."""
+    if not store.has_shapes():
         return None
-    by_name = db.read_images(database)
-    ids = {i: by_name[n].image_id for i, n in names.items() if n in by_name}
-    return DatabaseKeypoints(database, ids) if ids else None
+    by_name = store.image_ids()
+    ids = {i: by_name[n] for i, n in names.items() if n in by_name}
+    return StoreKeypoints(store, ids) if ids else None
+
+
+def database_keypoints(
+    database: FeatureStore | Path, names: dict[int, str]
+) -> StoreKeypoints | None:
+    """`store_keypoints` of a database file (or store)."""
+    return store_keypoints(as_store(database), names)
 
 
 def paste_pyramid(

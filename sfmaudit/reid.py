@@ -32,8 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cascade import file_and_sha, manifest_object, verified_session
 from .errors import InputError
+from .models import file_and_sha, manifest_object, verified_session
 from .scores import read_bgr
 from .sfmmap import SfmMap
 

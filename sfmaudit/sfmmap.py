@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING, BinaryIO
 import numpy as np
 import pycolmap
 
-from . import database as db
-from .colmap_io import ColmapModel, PointArrays, check_tracks, read_model, read_points3D
+from .colmap_io import ColmapModel, PointArrays, check_tracks
 from .errors import InputError, shorten
-from .keypoints import ArrayKeypoints, DatabaseKeypoints, database_keypoints
+from .features import FeatureStore, as_store, source_store
+from .keypoints import ArrayKeypoints, StoreKeypoints, store_keypoints
 from .spill import chunks, frozen, read_into, release, spilled, write_at
 
 if TYPE_CHECKING:
@@ -61,8 +61,8 @@ class SfmMap:
     source: MapSource | None = None
     notes: tuple[str, ...] = field(default=())
     mean_reprojection_error: float | None = None  # pixels, over the points as loaded
-    # Each image's keypoint shapes and descriptors (the database's), None when not shipped.
-    keypoints: DatabaseKeypoints | ArrayKeypoints | None = None
+    # Each image's keypoint shapes and descriptors (the feature store's), None when not shipped.
+    keypoints: StoreKeypoints | ArrayKeypoints | None = None
     # Loaded to describe (`info`): the database's descriptors were checked, not read.
     descriptors_unread: bool = False
 
@@ -223,25 +223,28 @@ def _images(model: ColmapModel) -> dict[int, MapImage]:
 
 
 def _descriptors(
-    path: Path,
+    features: FeatureStore | Path,
     points: PointArrays,
     names: dict[int, str],
     seed: int,
     unusable: frozenset[int] = frozenset(),
     gather: bool = True,
 ) -> tuple[np.ndarray | None, str | None]:
-    """One SIFT descriptor per point from the database, or None with a note saying why;
-    without `gather`, only checked against the model (an empty (0, 128) array when present).
+    """One SIFT descriptor per point from the feature store (or the database file `features`),
+    or None with a note saying why; without `gather`, only checked against the model (an empty
+    (0, 128) array when present).
 
     An image in `unusable` (a bad name, say) that the database lacks costs only its own
     observations: points take their descriptor from another element of their track.
     """
-    by_name = db.read_images(path)
+    store = as_store(features)
+    path = store.path
+    by_name = store.image_ids()
     missing = {i for i, n in names.items() if n not in by_name}
     for image_id in sorted(missing - unusable):
         raise InputError(path, f"image '{names[image_id]}' of the model is not in the database")
-    to_db = {i: by_name[n].image_id for i, n in names.items() if i not in missing}
-    counts = db.read_descriptor_counts(path, set(to_db.values()))  # checks every blob's size
+    to_db = {i: by_name[n] for i, n in names.items() if i not in missing}
+    counts = store.descriptor_counts(set(to_db.values()))  # checks every blob's size
     if not counts:
         return None, f"database {path.name} holds no SIFT descriptors"
     chosen = _avoid(points, choose_track_elements(points.track_offsets, seed), missing)
@@ -266,7 +269,7 @@ def _descriptors(
     # writes, not a mapping: a mapped read pulls its 64 KiB neighbourhood in with it).
     with tempfile.TemporaryFile(prefix="sfmaudit-descriptors-") as scratch:
         by_db = {to_db[i]: span for i, span in spans.items()}
-        for db_id, table in db.iter_descriptors(path, sorted(by_db)):
+        for db_id, table in store.iter_descriptors(sorted(by_db)):
             lo, hi = by_db[db_id]
             write_at(scratch, np.ascontiguousarray(table[kp_of[grouped[lo:hi]]]).data, lo * 128)
         release(kp_of)
@@ -400,13 +403,26 @@ def _avoid(points: PointArrays, chosen: np.ndarray, images: set[int]) -> np.ndar
 
 
 def load_map(source: MapSource, seed: int = 0, *, read_descriptors: bool = True) -> SfmMap:
-    """Read the model (each file once) and, read-only, its database into an SfmMap.
+    """Read, read-only, the map `source` resolved to, with the reader that found it.
 
-    `read_descriptors=False` (`info`): the database's descriptors are checked against the
-    model but not read (a third of the load); such a map can be described, not attacked.
+    `read_descriptors=False` (`info`): the descriptors are checked against the model but not
+    read (a third of the load); such a map can be described, not attacked.
     """
-    model = read_model(source.model_dir, source.model_format)
-    points = read_points3D(source.model_dir, source.model_format)
+    from .readers import reader_of  # the readers build on this module
+
+    return reader_of(source).load(source, seed, read_descriptors)
+
+
+def build_map(
+    source: MapSource,
+    model: ColmapModel,
+    points: PointArrays,
+    seed: int = 0,
+    *,
+    read_descriptors: bool = True,
+) -> SfmMap:
+    """The SfmMap of a reader's parsed model: checked, with its features store's descriptors
+    and keypoint shapes (`model.path` names the files in errors)."""
     if points.point3D_ids.size == 0:
         raise InputError(model.path("points3D"), "empty model: no points")
     if len(model.images) == 0:
@@ -415,18 +431,19 @@ def load_map(source: MapSource, seed: int = 0, *, read_descriptors: bool = True)
     images = _images(model)
     notes = []
     descriptors = keypoints = None
-    if source.database is None:
+    store = source_store(source)
+    if store is None:
         notes.append("no database.db: the map has no descriptors")
     else:
         names = {i: im.name for i, im in images.items()}
         unusable = frozenset(i for i, im in images.items() if im.problem)
         descriptors, note = _descriptors(
-            source.database, points, names, seed, unusable, gather=read_descriptors
+            store, points, names, seed, unusable, gather=read_descriptors
         )
         notes += [note] if note else []
         if descriptors is not None:
             usable = {i: n for i, n in names.items() if i not in unusable}
-            keypoints = database_keypoints(source.database, usable)
+            keypoints = store_keypoints(store, usable)
     rgb = points.rgb if _has_colour(points.rgb) else None
     if rgb is None:
         notes.append("all points share one colour: the map carries no colour")

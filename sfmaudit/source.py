@@ -1,4 +1,7 @@
-"""Resolve a MAP argument (folder, archive or http(s) URL) into local COLMAP model paths."""
+"""Resolve a MAP argument (folder, archive or http(s) URL) into local model paths.
+
+Which format a folder holds is the map readers' call (readers.READERS, asked in order).
+"""
 
 from __future__ import annotations
 
@@ -31,12 +34,11 @@ from rich.progress import (
 )
 
 from sfmaudit.errors import InputError
+from sfmaudit.readers import READERS
 
-__all__ = ["Limits", "MapSource", "find_model_dir", "open_source"]
+__all__ = ["Limits", "MapSource", "find_model", "find_model_dir", "open_source"]
 
 CHUNK = 1 << 20
-MODEL_FILES = ("cameras", "images", "points3D")
-FORMATS = ("bin", "txt")
 ARCHIVE_KINDS = ".zip, .tar, .tar.gz/.tgz, .tar.bz2 or .tar.xz"
 # Decoder failures surface as any of these depending on codec and Python version.
 _UNPACK_ERRORS = (
@@ -75,65 +77,33 @@ class MapSource:
     model_format: str
     database: Path | None
     images_dir: Path | None
+    reader: str = "colmap"  # the readers.READERS entry that found the model and loads it
+    features: Path | None = None  # keypoints and descriptors elsewhere (hloc's features.h5)
 
     def resolved(self) -> dict[str, str | None]:
         """Which model folder, database and photo folder the MAP resolved to, for people."""
-        return {
+        out = {
             "model": f"{self.model_dir} ({self.model_format})",
             "database": None if self.database is None else str(self.database),
             "images": None if self.images_dir is None else str(self.images_dir),
         }
+        # Only where set: what COLMAP maps print stays as it was.
+        return out | ({} if self.features is None else {"features": str(self.features)})
 
 
 # ---------------------------------------------------------------- model discovery
 
 
-def _present(folder: Path) -> dict[str, list[str]]:
-    """Model file names present in folder, grouped by format."""
-    return {
-        fmt: [f"{n}.{fmt}" for n in MODEL_FILES if (folder / f"{n}.{fmt}").is_file()]
-        for fmt in FORMATS
-    }
-
-
-def _complete_format(folder: Path) -> str | None:
-    """Format with all three model files in folder (bin preferred); raise if only partial."""
-    present = _present(folder)
-    for fmt in FORMATS:
-        if len(present[fmt]) == len(MODEL_FILES):
-            return fmt
-    # Partial model: report the missing file of the format that is most nearly complete.
-    fmt = max(FORMATS, key=lambda f: len(present[f]))
-    if not present[fmt]:
-        return None
-    missing = next(f"{n}.{fmt}" for n in MODEL_FILES if f"{n}.{fmt}" not in present[fmt])
-    found = ", ".join(present["bin"] + present["txt"])
-    raise InputError(
-        folder / missing,
-        f"missing (found {found}; cameras, images and points3D "
-        "must all be present, in the same format)",
-    )
-
-
-def _numbered_submodels(sparse: Path) -> list[Path]:
-    """Numbered sub-folders of sparse/ that hold model files, lowest number first."""
-    if not sparse.is_dir():
-        return []
-    subs = [p for p in sparse.iterdir() if p.name.isdigit() and p.is_dir()]
-    return [p for p in sorted(subs, key=lambda p: int(p.name)) if any(_present(p).values())]
-
-
-def find_model_dir(root: Path) -> tuple[Path, str]:
-    """Folder holding the COLMAP model under root (., sparse/ or sparse/N/) and its format."""
+def find_model(root: Path) -> tuple[str, Path, str]:
+    """The reader that finds a model under root, the model's folder and its format."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(root, "not a folder")
     try:
-        sparse = root / "sparse"
-        for folder in (root, sparse, *_numbered_submodels(sparse)[:1]):
-            fmt = _complete_format(folder)
-            if fmt:
-                return folder, fmt
+        for reader in READERS.values():
+            found = reader.detect(root)
+            if found is not None:
+                return reader.name, *found
     except OSError as e:
         raise InputError(root, f"cannot read folder: {e.strerror or e}") from e
     raise InputError(
@@ -141,6 +111,11 @@ def find_model_dir(root: Path) -> tuple[Path, str]:
         "not a COLMAP model: no cameras.bin/cameras.txt, images.bin/images.txt "
         "or points3D.bin/points3D.txt found in ., sparse/ or sparse/0/",
     )
+
+
+def find_model_dir(root: Path) -> tuple[Path, str]:
+    """Folder holding the model under root (COLMAP's: ., sparse/ or sparse/N/) and its format."""
+    return find_model(root)[1:]
 
 
 def _given(path: Path | str | None, want_dir: bool) -> Path | None:
@@ -182,20 +157,23 @@ def _project_top(root: Path, model_dir: Path) -> Path:
 def _source_at(
     origin: str,
     root: Path,
-    model: tuple[Path, str],
+    model: tuple[str, Path, str],
     database: Path | None,
     images: Path | None,
     top: Path | None = None,
 ) -> MapSource:
-    """MapSource for a model found under root, discovering database.db and images/ near it."""
-    top = top or _project_top(root.absolute(), model[0].absolute())
-    model_dir = model[0].absolute()
+    """MapSource for a model found under root (reader, folder, format), discovering
+    database.db and images/ near it."""
+    reader, folder, fmt = model
+    top = top or _project_top(root.absolute(), folder.absolute())
+    model_dir = folder.absolute()
     return MapSource(
         origin=origin,
-        model_dir=model[0],
-        model_format=model[1],
+        model_dir=folder,
+        model_format=fmt,
         database=database or _discover(model_dir, top, "database.db", want_dir=False),
         images_dir=images or _discover(model_dir, top, "images", want_dir=True),
+        reader=reader,
     )
 
 
@@ -434,17 +412,17 @@ def _relabel(err: InputError, dest: Path, origin: str) -> InputError:
     return InputError(origin, f"{rel} (in archive): {err.problem}")
 
 
-def _model_in_archive(dest: Path, origin: str) -> tuple[Path, tuple[Path, str]]:
+def _model_in_archive(dest: Path, origin: str) -> tuple[Path, tuple[str, Path, str]]:
     """Archive root and model found at the unpacked root or in its single top-level folder."""
     try:
-        return dest, find_model_dir(dest)
+        return dest, find_model(dest)
     except InputError as first:
         top = _top_folder(dest)
         # A partial model at the root is reported as is; only "no model at all" looks deeper.
         if top is None or Path(first.path) != dest:
             raise _relabel(first, dest, origin) from None
         try:
-            return top, find_model_dir(top)
+            return top, find_model(top)
         except InputError as e:
             raise _relabel(first if Path(e.path) == top else e, dest, origin) from None
 
@@ -588,7 +566,7 @@ def open_source(
         if not path.is_dir():
             raise InputError(path, f"not a folder or a supported archive ({ARCHIVE_KINDS})")
         root = path
-        yield _source_at(origin, root, find_model_dir(root), database, images)
+        yield _source_at(origin, root, find_model(root), database, images)
         return
     with _scratch() as tmp:
         yield _from_archive(origin, path, tmp / "unpacked", limits, database, images)

@@ -45,8 +45,8 @@ from typing import Protocol
 import numpy as np
 import pycolmap
 
-from . import database as db
 from .errors import InputError
+from .features import FeatureStore, SiftSettings, as_store, source_store
 from .sfmmap import SfmMap
 
 RATIO = 0.8
@@ -55,7 +55,7 @@ MIN_INLIERS = 12  # fewer is a guess, not a localisation (COLMAP's registration 
 METRIC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # metres, degrees (hloc)
 RELATIVE_THRESHOLDS = ((0.01, 2.0), (0.025, 5.0), (0.10, 10.0))  # fraction of extent, degrees
 _MATCH_BLOCK_FLOATS = 1 << 23  # 32 MB similarity block, whatever the map's size
-_BASE_MIN_SCALE = 0.8  # smallest SIFT scale (px) at COLMAP's defaults: first_octave -1, full size
+DEFAULT_SIFT = SiftSettings()  # COLMAP's extraction defaults
 
 
 # ------------------------------------------------------------------ inputs
@@ -124,12 +124,15 @@ class ArrayDescriptors:
         return self.descriptors[at]
 
 
-def database_descriptors(sfm: SfmMap, database: Path | None = None) -> ArrayDescriptors | None:
-    """Every track element's descriptor, read once from the map's database (read-only)."""
-    path = database or (sfm.source.database if sfm.source is not None else None)
-    if path is None or sfm.descriptors is None:
+def database_descriptors(
+    sfm: SfmMap, database: FeatureStore | Path | None = None
+) -> ArrayDescriptors | None:
+    """Every track element's descriptor, read once from the map's feature store (read-only)."""
+    store = as_store(database) if database else source_store(sfm.source)
+    if store is None or sfm.descriptors is None:
         return None
-    by_name = db.read_images(path)
+    path = store.path
+    by_name = store.image_ids()
     unique = np.unique(sfm.track_image_ids)
     to_db = np.zeros(len(unique), np.int64)
     for k, image_id in enumerate(unique.tolist()):
@@ -138,81 +141,18 @@ def database_descriptors(sfm: SfmMap, database: Path | None = None) -> ArrayDesc
             raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
         if image.name not in by_name:
             raise InputError(path, f"image '{image.name}' of the model is not in the database")
-        to_db[k] = by_name[image.name].image_id
+        to_db[k] = by_name[image.name]
     db_ids = to_db[np.searchsorted(unique, sfm.track_image_ids)]
-    descs = db.read_keypoint_descriptors(path, db_ids, sfm.track_point2D_idxs)
+    descs = store.element_descriptors(db_ids, sfm.track_point2D_idxs)
     return ArrayDescriptors.from_elements(sfm.track_image_ids, sfm.track_point2D_idxs, descs)
 
 
 # ------------------------------------------------------------------ query features
 
 
-@dataclass(frozen=True)
-class SiftSettings:
-    """The SIFT options that decide which keypoints a query shares with the map."""
-
-    max_num_features: int = 8192
-    max_image_size: int = 3200
-    first_octave: int = -1
-    max_num_orientations: int = 2
-    peak_threshold: float = 0.02 / 3
-    upright: bool = False
-    estimate_affine_shape: bool = False
-
-    def options(self, max_keypoints: int) -> pycolmap.FeatureExtractionOptions:
-        """pycolmap options, one thread, at most `max_keypoints` features."""
-        opts = pycolmap.FeatureExtractionOptions(num_threads=1)
-        opts.max_image_size = self.max_image_size
-        sift = opts.sift
-        sift.max_num_features = min(self.max_num_features, max_keypoints)
-        sift.first_octave = self.first_octave
-        sift.max_num_orientations = self.max_num_orientations
-        sift.peak_threshold = self.peak_threshold
-        sift.upright = self.upright
-        sift.estimate_affine_shape = self.estimate_affine_shape
-        return opts
-
-
-def _scales_angles(kps: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """Scale and orientation of COLMAP keypoints, None for bare (x, y) rows."""
-    if kps.shape[1] == 4:
-        return kps[:, 2], kps[:, 3]
-    if kps.shape[1] == 6:
-        return np.hypot(kps[:, 2], kps[:, 4]), np.arctan2(kps[:, 4], kps[:, 2])
-    return None
-
-
-def sift_settings_from_database(path: Path, sample: int = 8) -> SiftSettings:
+def sift_settings_from_database(path: FeatureStore | Path, sample: int = 8) -> SiftSettings:
     """COLMAP defaults, corrected by what the stored keypoints of `sample` images reveal."""
-    counts = db.keypoint_counts(path)
-    ids = sorted(counts, key=lambda i: -counts[i])[:sample]
-    kps = [k for k in db.read_keypoints(path, set(ids)).values() if len(k)]
-    info = [(k, _scales_angles(k)) for k in kps]
-    info = [(k, sa) for k, sa in info if sa is not None]
-    if not info:
-        return SiftSettings()
-    scale = np.concatenate([sa[0] for _, sa in info])
-    angle = np.concatenate([sa[1] for _, sa in info])
-    # Each octave up (or halving of the image) doubles the smallest scale found.
-    level = int(np.clip(np.round(np.log2(max(scale.min(), 1e-6) / _BASE_MIN_SCALE)), 0, 4))
-    # A second orientation repeats a keypoint's position; one per keypoint repeats almost none.
-    repeats = np.mean([1 - len(np.unique(k[:, :2], axis=0)) / len(k) for k, _ in info])
-    # A similarity keeps a11 = a22 and a12 = -a21; affine shapes break that.
-    affine = any(
-        k.shape[1] == 6
-        and (np.abs(k[:, [2, 3]] - k[:, [5, 4]] * [1, -1]).max(1) > 1e-3 * sa[0]).any()
-        for k, sa in info
-    )
-    # A cap shows as many images stopping at exactly the same count.
-    top = max(counts.values())
-    capped = sum(c == top for c in counts.values()) >= max(2, len(counts) // 5)
-    return SiftSettings(
-        max_num_features=top if capped else SiftSettings.max_num_features,
-        first_octave=-1 + level,
-        max_num_orientations=2 if repeats > 0.05 else 1,
-        upright=bool(np.abs(angle).max() < 1e-6),
-        estimate_affine_shape=affine,
-    )
+    return as_store(path).extraction_settings(sample)
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,7 +206,7 @@ def _extract(
 
 
 def extract_query_features(
-    photo: Path, settings: SiftSettings = SiftSettings(), max_keypoints: int = 4096
+    photo: Path, settings: SiftSettings = DEFAULT_SIFT, max_keypoints: int = 4096
 ) -> QueryFeatures:
     """SIFT of `photo` as COLMAP extracts it (at most `max_keypoints`), cached per photo."""
     try:
@@ -605,7 +545,7 @@ def evaluate_utility(
     *,
     scale: float | None,
     seed: int,
-    sift: SiftSettings = SiftSettings(),
+    sift: SiftSettings = DEFAULT_SIFT,
     max_keypoints: int = 4096,
 ) -> Utility:
     """Localise every query against `sfm` with itself held out; recall, errors and timings."""
@@ -662,8 +602,8 @@ def variant_utilities(
         pick = np.random.default_rng(seed).choice(len(chosen), queries, replace=False)
         chosen = [chosen[i] for i in sorted(pick)]
     source = database_descriptors(sfm)
-    database = sfm.source.database if sfm.source is not None else None
-    settings = sift_settings_from_database(database) if database is not None else SiftSettings()
+    store = source_store(sfm.source)
+    settings = store.extraction_settings() if store is not None else SiftSettings()
     return [
         evaluate_utility(v.sfm, chosen, source, scale=scale, seed=seed, sift=settings)
         for v in variants

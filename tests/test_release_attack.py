@@ -193,17 +193,12 @@ def test_database_keypoints_need_shapes(shaped):
     assert shipped.keypoints is None and shipped.descriptors is not None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="database_keypoints decides from the first non-empty keypoints row only "
-    "(database.keypoint_columns): one positions-only image there hides every other "
-    "image's shapes, and the release setting is skipped for the whole map",
-)
 def test_one_image_without_shapes_does_not_hide_the_others(shaped):
     root, sfm, first, second = shaped
     _positions_only(root / "database.db", {first})
     found = load(root).keypoints
     assert found is not None and found.read(sfm, second) is not None
+    assert found.read(sfm, first) is None  # that image's own rows have no shapes
 
 
 def test_array_keypoints_without_a_map_image_are_unknown():

@@ -9,7 +9,6 @@ out); parity is always checked against the trained net's own forward.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import warnings
 from pathlib import Path
@@ -19,6 +18,7 @@ import torch
 from torch import nn
 
 from ..cascade import split_descriptors
+from ..models import sha256_file as sha256
 from .fit import FitConfig, load_checkpoint
 from .lean import Lean
 from .nets import (
@@ -158,15 +158,6 @@ def parity(module: Exported, path: Path, net: str, h: int = 128, w: int = 192, a
     if net == "visib":  # what the scan thresholds is the probability, not the logit's scale
         got, ref = 1 / (1 + np.exp(-got)), 1 / (1 + np.exp(-ref))
     return float(np.abs(got - ref).max())
-
-
-def sha256(path: Path) -> str:
-    """Hex digest of a file."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def manifest_entry(cfg: FitConfig, state: dict, variant: str, path: Path, diff: float) -> dict:

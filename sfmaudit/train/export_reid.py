@@ -22,7 +22,6 @@ blurred photo's rank of its own photo identical.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import importlib.metadata
 import json
 import os
@@ -39,7 +38,8 @@ import torch.nn.functional as F
 from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
-from ..cascade import ort_session
+from ..models import ort_session
+from ..models import sha256_file as sha256
 from ..reid import REID_KEY, preprocess, reid_rank
 from ..scores import read_bgr
 from .losses import load_efficientnet_lite0
@@ -255,11 +255,6 @@ def parity(module: Embedder, path: Path, photos: list[np.ndarray]) -> dict:
         "flat_max_rank_shift": int(shift),
         "top1_by_kind": {k: float(np.mean(np.asarray(r) == 1)) for k, r in ranks_got.items()},
     }
-
-
-def sha256(path: Path) -> str:
-    """Hex digest of a file."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def manifest_entry(path: Path, weights: str, checks: dict, folders: list[Path]) -> dict:
