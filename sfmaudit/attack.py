@@ -363,6 +363,9 @@ class PlanContext:
     decoder: object | None  # the descriptor decoder, when installed and the map has keypoints
     floor: bool = True  # check a cascade against interpolation
     patches: tuple[Attack, ...] | None = None  # release attacks given as they are (scan_view)
+    models_dir: Path | None = None  # where a family finds its models (None: the installed ones)
+    threads: int = 1  # onnxruntime threads of the sessions a family opens
+    planned: list[Attack] = field(default_factory=list)  # the attacks of the families before
 
 
 def _floor(ctx: PlanContext) -> list[Attack]:
@@ -385,6 +388,20 @@ def _patches(ctx: PlanContext) -> list[Attack]:
     return list(patch_attacks(ctx.target, ctx.main, ctx.subsets, ctx.decoder))
 
 
+def _geometry(ctx: PlanContext) -> list[Attack]:
+    """The paper's setting: decoded patches through keypoint shapes inferred from context."""
+    from .geometry import inferred_attacks
+
+    return [] if ctx.patches is not None else inferred_attacks(ctx)
+
+
+def _composite(ctx: PlanContext) -> list[Attack]:
+    """Colourless patch attacks under the variant's colour (luminance / chroma merge)."""
+    from .composite import composite_attacks
+
+    return composite_attacks(ctx)
+
+
 def _references(ctx: PlanContext) -> list[Attack]:
     """The flat no-information references."""
     return [FlatReference("grey"), FlatReference("mean colour")]
@@ -396,13 +413,18 @@ ATTACKS: dict[str, Callable[[PlanContext], list[Attack]]] = {
     "interpolation": _floor,
     "cascade": _subsets,
     "patches": _patches,
+    "geometry": _geometry,
     "references": _references,
 }
 
 
 def planned_attacks(ctx: PlanContext) -> tuple[Attack, ...]:
-    """The variant's own attack, then every registered family's attacks on it."""
-    return (ctx.main, *(a for factory in ATTACKS.values() for a in factory(ctx)))
+    """The variant's own attack, then every registered family's attacks on it, in order (a
+    family sees those before it in `ctx.planned`)."""
+    ctx.planned[:] = [ctx.main]
+    for factory in ATTACKS.values():
+        ctx.planned += factory(ctx)
+    return tuple(ctx.planned)
 
 
 def make_attack(

@@ -144,18 +144,20 @@ class PatchAttack:
         keypoints = ctx.keypoints()
         if keypoints is None:
             return None
+        return ctx.shared(
+            ("pasted", self.decoder.entry.sha256), lambda: self.paste_all(ctx, keypoints)
+        )
 
-        def make() -> Pasted:
-            start = time.perf_counter()
-            decoded = self.decoder(keypoints.descriptors)
-            ctx.timings["decode_s"] = time.perf_counter() - start
-            start = time.perf_counter()
-            crop = ctx.report
-            out = paste((crop.out_h, crop.out_w), crop, keypoints, decoded)
-            ctx.timings["paste_s"] = time.perf_counter() - start
-            return out
-
-        return ctx.shared(("pasted", self.decoder.entry.sha256), make)
+    def paste_all(self, ctx, keypoints: CameraKeypoints) -> Pasted:
+        """Every keypoint's decoded patch pasted through its frame into the report's window."""
+        start = time.perf_counter()
+        decoded = self.decoder(keypoints.descriptors)
+        ctx.timings["decode_s"] = ctx.timings.get("decode_s", 0.0) + time.perf_counter() - start
+        start = time.perf_counter()
+        crop = ctx.report
+        out = paste((crop.out_h, crop.out_w), crop, keypoints, decoded)
+        ctx.timings["paste_s"] = ctx.timings.get("paste_s", 0.0) + time.perf_counter() - start
+        return out
 
     def base_image(self, ctx) -> np.ndarray:
         """What the patches are pasted on: the named cascade's image, else interpolation or grey."""

@@ -170,7 +170,15 @@ def variant(
         found = [_attack(target, sub, options, cache) for sub in attribute_subsets(attack.attrs)]
         # A subset without a model would only repeat the interpolation floor.
         subsets = tuple(replace(a, stage="subsets_s") for a in found if a.cascade is not None)
-    attacks = planned_attacks(PlanContext(target, attack, subsets, decoder))
+    where = PlanContext(
+        target,
+        attack,
+        subsets,
+        decoder,
+        models_dir=options.models_dir,
+        threads=max(1, options.threads),
+    )
+    attacks = planned_attacks(where)
     label = spec.label if spec else "unstripped"
     return Variant(label, spec, target, attack, attacks)
 

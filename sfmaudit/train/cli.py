@@ -409,6 +409,22 @@ def orient(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
     click.echo(json.dumps(best))
 
 
+@train.command(name="export-geometry")
+@click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--out", type=DIR, default=Path("models"), show_default=True)
+@click.option("--compact", type=click.Path(path_type=Path, dir_okay=False), default=None)
+def export_geometry_cmd(run_dir: Path, out: Path, compact: Path | None) -> None:
+    """Export the best keypoint-geometry head of RUN_DIR to OUT/geometry.onnx (and compact it)."""
+    from .orient import compact_orient, export_geometry
+
+    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    entry = export_geometry(run_dir / "best.pt", out, {"log_records": len(log)})
+    if compact is not None:
+        compact_orient(run_dir, compact)
+    diff = entry["parity_max_abs_diff"]
+    click.echo(f"{out / entry['file']}: {entry['bytes']:,} bytes, parity {diff:.2e}")
+
+
 @train.command(name="export-decoder")
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--out", type=DIR, default=Path("models"), show_default=True)

@@ -87,10 +87,7 @@ class OrientNet(nn.Module):
             [e_c[:, None].expand_as(e_n), e_n, radius.log()[..., None], rank[..., None]], -1
         )
         coef = self.message(invariant).float().reshape(b, k, self.hidden, 2, self.harmonics)
-        # Image y points down; COLMAP's angle turns x towards y, so atan2(y, x) is that angle.
-        phi = torch.atan2(offsets[..., 1], offsets[..., 0]).float()  # (B, K)
-        m = torch.arange(1, self.harmonics + 1, device=offsets.device)
-        cos, sin = torch.cos(phi[..., None] * m), torch.sin(phi[..., None] * m)  # (B, K, M)
+        cos, sin = harmonics_of(offsets / radius[..., None], self.harmonics)  # (B, K, M)
         a, c = coef[:, :, :, 0], coef[:, :, :, 1]  # (B, K, H, M): cos and sin coefficients
         # sum_j a cos(m(phi - t)) + c sin(m(phi - t)), expanded in cos(mt) and sin(mt).
         on_cos = torch.einsum("bkhm,bkm->bhm", a, cos) + torch.einsum("bkhm,bkm->bhm", c, sin)
@@ -101,6 +98,19 @@ class OrientNet(nn.Module):
         logits = self.head(per_bin)[..., 0] + self.prior(e_c)
         log_scale = self.scale(torch.cat([votes.mean(1), e_c], -1))[..., 0]
         return logits.float(), log_scale.float()
+
+
+def harmonics_of(unit: torch.Tensor, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos(m phi), sin(m phi) for m = 1..count of unit vectors (..., 2), by the angle-addition
+    recursion: exact, and ONNX has no atan2. Image y points down and COLMAP's angle turns x
+    towards y, so phi is measured as COLMAP measures a keypoint's orientation."""
+    c1, s1 = unit[..., 0].float(), unit[..., 1].float()
+    cos, sin = [c1], [s1]
+    for _ in range(count - 1):
+        c, s = cos[-1], sin[-1]
+        cos.append(c * c1 - s * s1)
+        sin.append(s * c1 + c * s1)
+    return torch.stack(cos, -1), torch.stack(sin, -1)
 
 
 def decode_angle(logits: torch.Tensor) -> torch.Tensor:
@@ -289,3 +299,83 @@ def fit_orient(train: list[Path], val: list[Path], run_dir: Path, cfg: OrientCon
             torch.save(state, run_dir / "tmp.pt")
             (run_dir / "tmp.pt").replace(last)
     return best or {}
+
+
+# ---------------------------------------------------------------- export
+
+
+def load_orient(path: Path) -> tuple[OrientNet, dict]:
+    """The net of a checkpoint (best.pt, last.pt or a compact one) and its training record."""
+    state = torch.load(path, weights_only=False, map_location="cpu")
+    cfg = state.get("config") or asdict(OrientConfig())
+    net = OrientNet(cfg["embed"], cfg["hidden"])
+    net.load_state_dict({k: v.float() for k, v in state["model"].items()})
+    return net.eval(), {"step": state["step"], "config": cfg, "best": state.get("best")}
+
+
+def compact_orient(run_dir: Path, out: Path) -> None:
+    """The best weights (fp16), step and config without optimiser state: small enough to
+    commit, and `fit_orient` resumes from it when copied to RUN_DIR/last.pt."""
+    net, record = load_orient(run_dir / "best.pt")
+    last = torch.load(run_dir / "last.pt", weights_only=False, map_location="cpu")
+    state = {
+        "model": {k: v.half() for k, v in net.state_dict().items()},
+        "step": record["step"],
+        "config": last.get("config"),
+        "best": last.get("best"),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, out)
+
+
+def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None) -> dict:
+    """`checkpoint`'s net as models_dir/geometry.onnx, recorded as the manifest's "geometry"."""
+    import onnxruntime as ort
+
+    from .export_reid import sha256, write_manifest_key
+
+    net, record = load_orient(checkpoint)
+    path = models_dir / "geometry.onnx"
+    rng = np.random.default_rng(0)
+    n, k = 37, NEIGHBOURS
+    centre = torch.from_numpy(rng.integers(0, 120, (n, 128)).astype(np.float32))
+    neighbours = torch.from_numpy(rng.integers(0, 120, (n, k, 128)).astype(np.float32))
+    offsets = torch.from_numpy(rng.normal(0, 1, (n, k, 2)).astype(np.float32))
+    with torch.no_grad():
+        want = [t.numpy() for t in net(centre, neighbours, offsets)]
+        torch.onnx.export(
+            net,
+            (centre, neighbours, offsets),
+            str(path),
+            input_names=["centre", "neighbours", "offsets"],
+            output_names=["logits", "log_scale"],
+            dynamic_axes={"centre": {0: "N"}, "neighbours": {0: "N"}, "offsets": {0: "N"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feeds = {"centre": centre.numpy(), "neighbours": neighbours.numpy(), "offsets": offsets.numpy()}
+    got = session.run(None, feeds)
+    diff = max(float(np.abs(a - b).max()) for a, b in zip(want, got, strict=True))
+    entry = {
+        "file": path.name,
+        "sha256": sha256(path),
+        "bytes": path.stat().st_size,
+        "opset": 17,
+        "bins": BINS,
+        "neighbours": NEIGHBOURS,
+        "inputs": {
+            "centre": "Nx128 uint8 SIFT values as float",
+            "neighbours": f"Nx{NEIGHBOURS}x128: the {NEIGHBOURS} nearest keypoints' descriptors",
+            "offsets": f"Nx{NEIGHBOURS}x2: their offsets (pixels) over the median of their norms",
+        },
+        "outputs": {
+            "logits": f"Nx{BINS}: orientation bin b at b*{360 // BINS} degrees (COLMAP angle)",
+            "log_scale": "N: log(scale / the median neighbour distance)",
+        },
+        "training": {"steps": record["step"], **record["config"], "sets": sets},
+        "validation": record["best"],
+        "parity_max_abs_diff": diff,
+    }
+    write_manifest_key(models_dir, "geometry", entry)
+    return entry

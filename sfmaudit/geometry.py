@@ -1,0 +1,194 @@
+"""The paper's setting attacked like the release one: keypoint shapes inferred from context.
+
+A map that ships one descriptor per point and no keypoint shapes (the paper's setting, what
+`strip --strip keypoints` writes) still lets an attacker paste decoded patches: a SIFT
+descriptor is computed in its keypoint's frame, and how the neighbouring descriptors sit
+around it fixes that frame. The geometry head (`models/geometry.onnx`, trained by
+`sfmaudit.train.orient`) predicts each visible point's orientation and scale from its
+descriptor and its nearest visible neighbours' descriptors and offsets in the view; the
+descriptor decoder's patches are then pasted through those frames, as in the release setting.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .keypoints import CameraKeypoints
+from .models import default_models_dir, file_and_sha, manifest_object, verified_session
+from .patches import PatchAttack, PatchDecoder, load_decoder_entry
+from .render import project
+from .visibility import visib_sparse
+
+GEOMETRY_KEY = "geometry"
+BATCH = 4096
+
+
+@dataclass(frozen=True)
+class GeometryEntry:
+    """The manifest's "geometry" object."""
+
+    path: Path
+    sha256: str
+    bins: int
+    neighbours: int
+    meta: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def describe(self) -> dict:
+        """Facts for the report."""
+        keys = ("training", "validation", "parity_max_abs_diff")
+        facts = {"file": self.path.name, "sha256": self.sha256, "neighbours": self.neighbours}
+        return facts | {k: self.meta[k] for k in keys if k in self.meta}
+
+
+def load_geometry_entry(models_dir: Path | None = None) -> GeometryEntry | None:
+    """The validated "geometry" entry of the manifest; None when no head is installed."""
+    manifest, raw, _ = manifest_object(models_dir, GEOMETRY_KEY)
+    if raw is None:
+        return None
+    path, sha = file_and_sha(raw, GEOMETRY_KEY, manifest)
+    bins, neighbours = raw.get("bins"), raw.get("neighbours")
+    if not isinstance(bins, int) or not isinstance(neighbours, int) or bins < 4 or neighbours < 2:
+        raise InputError(manifest, '"geometry" needs integer "bins" (>= 4) and "neighbours" (>= 2)')
+    return GeometryEntry(path, sha, bins, neighbours, dict(raw))
+
+
+def neighbourhoods(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's k nearest others (indices), their offsets over the radius, and the radius
+    (the median neighbour distance): the head's scale-free view of a neighbourhood."""
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(xy).query(xy, k + 1)
+    idx = idx[:, 1:]
+    off = xy[idx] - xy[:, None]
+    radius = np.median(np.linalg.norm(off, axis=-1), axis=1).clip(1e-3)
+    return idx, (off / radius[:, None, None]).astype(np.float32), radius
+
+
+def decode_angles(logits: np.ndarray) -> np.ndarray:
+    """Angle of the circular mean over the three bins around each row's argmax."""
+    bins = logits.shape[1]
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    near = (p.argmax(1)[:, None] + np.arange(-1, 2)) % bins
+    w = np.take_along_axis(p, near, 1)
+    angle = near * (2 * np.pi / bins)
+    return np.arctan2((w * np.sin(angle)).sum(1), (w * np.cos(angle)).sum(1))
+
+
+class GeometryHead:
+    """The geometry head in one onnxruntime session, checked against its sha256."""
+
+    def __init__(self, entry: GeometryEntry, threads: int = 1):
+        self.entry = entry
+        self.session = verified_session(entry.path, entry.sha256, threads, "geometry model")
+
+    def frames(self, xy: np.ndarray, descriptors: np.ndarray) -> np.ndarray:
+        """(N, 2, 2) COLMAP keypoint shapes for points at `xy` (pixels) with `descriptors`."""
+        k = self.entry.neighbours
+        idx, offsets, radius = neighbourhoods(xy, k)
+        d = descriptors.astype(np.float32)
+        logits, log_scale = [], []
+        for i in range(0, len(xy), BATCH):
+            rows = slice(i, i + BATCH)
+            feeds = {"centre": d[rows], "neighbours": d[idx[rows]], "offsets": offsets[rows]}
+            out = self.session.run(None, feeds)
+            logits.append(out[0])
+            log_scale.append(out[1])
+        angle = decode_angles(np.concatenate(logits))
+        scale = np.exp(np.concatenate(log_scale)) * radius
+        c, s = np.cos(angle) * scale, np.sin(angle) * scale
+        return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)
+
+
+_OPEN: dict[tuple, object] = {}  # (what, file, sha256, threads) -> session: one per process
+
+
+def open_geometry(
+    models_dir: Path | None, threads: int
+) -> tuple[GeometryHead, PatchDecoder] | None:
+    """The installed head and decoder, or None when either is missing."""
+    models_dir = models_dir or default_models_dir()
+    head_entry = load_geometry_entry(models_dir)
+    decoder_entry = load_decoder_entry(models_dir)
+    if head_entry is None or decoder_entry is None:
+        return None
+    key = (head_entry.path, head_entry.sha256, decoder_entry.path, decoder_entry.sha256, threads)
+    if key not in _OPEN:
+        _OPEN[key] = GeometryHead(head_entry, threads), PatchDecoder(decoder_entry, threads)
+    return _OPEN[key]
+
+
+@dataclass
+class InferredPatchAttack(PatchAttack):
+    """Decoded patches of the visible points' descriptors, pasted through inferred shapes."""
+
+    head: GeometryHead | None = None
+    family: str = "geometry"
+    setting: str = "paper"
+    stage: str = "geometry_s"
+
+    @property
+    def name(self) -> str:
+        """e.g. 'patches zD+G' (G: keypoint geometry inferred from the neighbourhood)."""
+        return f"patches {''.join(self.attrs)}+G"
+
+    @property
+    def key(self) -> tuple:
+        """What decides its output on given points."""
+        return ("geometry", self.attrs, self.base, self.head.entry.sha256)
+
+    def models(self) -> list[dict]:
+        """The head and the decoder."""
+        return [self.head.entry.describe(), self.decoder.entry.describe()]
+
+    def model_files(self) -> list[Path]:
+        """Their ONNX files."""
+        return [self.head.entry.path, self.decoder.entry.path]
+
+    def pasted(self, ctx):
+        """The visible points' patches pasted through their inferred shapes (once per view)."""
+        keypoints = ctx.shared(("inferred", self.head.entry.sha256), lambda: _inferred(ctx, self))
+        if keypoints is None:
+            return None
+        return ctx.shared(
+            ("pasted-inferred", self.head.entry.sha256), lambda: self.paste_all(ctx, keypoints)
+        )
+
+
+def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
+    """The points the view shows (z-buffer and sparse visibility at the report's size) as
+    keypoints: projected positions, the map's descriptors, inferred shapes."""
+    sfm = ctx.sfm
+    if sfm.descriptors is None:
+        return None
+    fm = ctx.rendered(ctx.size)
+    keep = visib_sparse(fm) & fm.valid
+    points = np.unique(fm.point_index[keep])
+    if len(points) <= attack.head.entry.neighbours:
+        return None
+    index, uv, _ = project(sfm.xyz[points], ctx.view.camera, ctx.view.cam_from_world)
+    points = points[index]
+    if len(points) <= attack.head.entry.neighbours:
+        return None
+    xy = np.asarray(uv, np.float64)
+    descriptors = np.ascontiguousarray(sfm.descriptors[points])
+    frames = attack.head.frames(xy, descriptors)
+    return CameraKeypoints(xy, frames, descriptors)
+
+
+def inferred_attacks(ctx) -> list:
+    """The paper-setting patch attacks a variant allows, when a head and decoder are installed."""
+    main = ctx.main
+    if "D" not in main.attrs or ctx.target.descriptors is None:
+        return []
+    found = open_geometry(ctx.models_dir, max(1, ctx.threads))
+    if found is None:
+        return []
+    head, decoder = found
+    cascades = {a.attrs: a.name for a in (main, *ctx.subsets) if a.cascade is not None}
+    wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(main.attrs)]
+    return [InferredPatchAttack(a, decoder, cascades.get(a), head=head) for a in wanted]
