@@ -27,7 +27,7 @@ from .errors import InputError
 from .keypoints import ArrayKeypoints
 from .models import DEFAULT_MODELS, MANIFEST, SessionCache, default_models_dir, sha256_file
 from .plan import Gate, ScanOptions, ScanPlan, open_decoder, variant
-from .reid import ReidNet
+from .embedding import ReidNet
 from .reidentify import Gallery
 from .results import CameraResult
 from .scan import THUMB, scan_one_view

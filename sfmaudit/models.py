@@ -2,7 +2,7 @@
 
 Every ONNX file is checked against its sha256 before a session is made; each cascade net's
 session is made once per process and reused (`SessionCache`). The cascade (cascade.py), the
-descriptor decoder (patches.py) and the re-identification net (reid.py) all load through here.
+descriptor decoder (patches.py) and the re-identification net (embedding.py) all load through here.
 No torch here: scanning must run on a plain onnxruntime install.
 """
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .reid import (
+from .embedding import (
     ReidNet,
     chance_top_k,
     covisible_hits,

@@ -325,7 +325,7 @@ def _estimate_pose(
 
 
 @dataclass(frozen=True)
-class Threshold:
+class PoseThreshold:
     """A recall bin: translation (map units) and rotation below which a pose is correct."""
 
     translation: float
@@ -333,14 +333,14 @@ class Threshold:
     label: str  # "0.25 m, 2°" or "1% of extent, 2°"
 
 
-def thresholds(extent: float, scale: float | None) -> tuple[Threshold, ...]:
+def thresholds(extent: float, scale: float | None) -> tuple[PoseThreshold, ...]:
     """hloc's metric bins with `scale` (metres per map unit), else fractions of `extent`."""
     if scale is not None:
         return tuple(
-            Threshold(m / scale, deg, f"{m:g} m, {deg:g}°") for m, deg in METRIC_THRESHOLDS
+            PoseThreshold(m / scale, deg, f"{m:g} m, {deg:g}°") for m, deg in METRIC_THRESHOLDS
         )
     return tuple(
-        Threshold(f * extent, deg, f"{f:.1%} of extent, {deg:g}°".replace(".0%", "%"))
+        PoseThreshold(f * extent, deg, f"{f:.1%} of extent, {deg:g}°".replace(".0%", "%"))
         for f, deg in RELATIVE_THRESHOLDS
     )
 
@@ -385,7 +385,7 @@ class Utility:
     reason: str | None  # why the variant cannot localise at all, else None
     scale: float | None  # metres per map unit, if known
     extent: float  # map units
-    thresholds: tuple[Threshold, ...]
+    thresholds: tuple[PoseThreshold, ...]
     results: tuple[QueryResult, ...]
     extract_seconds: float  # mean SIFT time per query photo (paid once, then cached)
 

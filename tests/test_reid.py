@@ -15,7 +15,7 @@ from conftest import EXAMPLE, REPO, load
 
 from sfmaudit.cascade import load_manifest, sha256_file
 from sfmaudit.errors import InputError
-from sfmaudit.reid import (
+from sfmaudit.embedding import (
     ReidNet,
     chance_top_k,
     covisible_hits,

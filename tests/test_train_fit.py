@@ -439,7 +439,7 @@ def test_fit_refuses_to_overwrite_a_run_and_a_bad_variant(cache, tmp_path):
     result = CliRunner().invoke(
         main, ["train", "fit", str(cache), str(tmp_path / "x"), "--attrs", "D,C"]
     )
-    assert result.exit_code == 2 and "use z plus" in result.output
+    assert result.exit_code == 2 and "every variant needs z" in result.output
 
 
 def test_resume_keeps_the_runs_rate_unless_a_new_one_is_given(cache, tmp_path):

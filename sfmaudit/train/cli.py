@@ -16,11 +16,13 @@ ATTRS = ("z", "D", "C")
 
 
 def parse_attrs(value: str) -> tuple[str, ...]:
-    """'z,D,C' or 'zDC' -> ("z", "D", "C"); z is required, order is the channel order."""
-    names = set(value.replace(",", "").replace(" ", ""))
-    if not names <= set(ATTRS) or "z" not in names:
-        raise click.BadParameter(f"{value!r}: use z plus any of D, C (e.g. z,D,C)")
-    return tuple(a for a in ATTRS if a in names)
+    """'z,D,C' or 'zDC' -> ("z", "D", "C"): the scanner's rule (z required, channel order)."""
+    from ..cascade import parse_attrs as parse
+
+    try:
+        return parse(value, ATTRS)
+    except ValueError as e:
+        raise click.BadParameter(f"{value!r}: {e}") from None
 
 
 def _names(value: str | None) -> tuple[str, ...]:

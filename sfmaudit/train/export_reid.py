@@ -1,7 +1,7 @@
 """Export the re-identification embedder (ImageNet EfficientNet-Lite0, from its wheel) to ONNX.
 
 `python -m sfmaudit.train.export_reid --out models` writes `reid_effnetlite0.onnx` and the
-top-level "reid" entry of `models/manifest.json` (see sfmaudit/reid.py for what it computes);
+top-level "reid" entry of `models/manifest.json` (see sfmaudit/embedding.py for what it computes);
 `--compare` prints size, parity and speed of each weight storage, `--compare-taps` the ranks
 of blurred photos for each candidate end block; neither writes anything.
 
@@ -40,7 +40,7 @@ from torch import nn
 
 from ..models import ort_session
 from ..models import sha256_file as sha256
-from ..reid import REID_KEY, preprocess, reid_rank
+from ..embedding import REID_KEY, preprocess, reid_rank
 from ..scores import read_bgr
 from .losses import load_efficientnet_lite0
 
@@ -273,7 +273,7 @@ def manifest_entry(path: Path, weights: str, checks: dict, folders: list[Path]) 
             "size": SIZE,
             "range": "RGB float32 in [0, 1]",
             "resize": "short side scaled to size (INTER_AREA down, INTER_LINEAR up), "
-            "central size x size square (sfmaudit.reid.preprocess)",
+            "central size x size square (sfmaudit.embedding.preprocess)",
         },
         "normalisation": {
             "in_graph": True,

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..cascade import variant_key  # noqa: F401 (one rule for scanning and training)
+
 ENCODER = (256, 256, 256, 512, 512, 512)
 DECODER = (512, 512, 512, 256, 256, 256)
 HEAD = (128, 64, 32)
@@ -28,9 +30,6 @@ VARIANTS = {"z": ("z",), "zC": ("z", "C"), "zD": ("z", "D"), "zDC": ("z", "D", "
 FULL = ("z", "D", "C")
 
 
-def variant_key(attrs: tuple[str, ...]) -> str:
-    """("z", "D", "C") -> "zDC"."""
-    return "".join(a for a in FULL if a in attrs)
 
 
 def in_channels(attrs: tuple[str, ...]) -> int:
