@@ -385,7 +385,7 @@ class Bench:
 
     def table2(self) -> list[dict]:
         """VisibNet (each installed input) and VisibSparse against the SfM labels."""
-        masks: dict[str, Callable] = {"sparse": Attack(("z",), "sparse").keep}
+        masks: dict[str, Callable] = {"sparse": Attack(("z",), "sparse").visible}
         rows: dict[str, dict] = {"sparse": visib_row("VisibSparse", None)}
         for attrs in VARIANTS:
             key = variant_key(attrs)
@@ -401,7 +401,7 @@ class Bench:
             )
             rows[key] = visib_row("VisibNet", key, note)
             if attack is not None:
-                masks[key] = lambda fm, t, a=attack: a.keep(a.restrict(fm), t)
+                masks[key] = lambda fm, t, a=attack: a.visible(a.restrict(fm), t)
         counts = {k: np.zeros(len(COUNT_KEYS), np.int64) for k in masks}
         spec = SampleSpec(size=self.size)
         for case in self.cases:

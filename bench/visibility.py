@@ -61,9 +61,9 @@ class KernelAttack(CascadeAttack):
 
     kernel: int = 3
 
-    def keep(self, fm: FeatureMap, timings: dict[str, float]) -> np.ndarray:
+    def visible(self, fm: FeatureMap, timings: dict[str, float]) -> np.ndarray:
         """VisibSparse at `kernel`, or (0) every point, as `scan --visibility none`."""
-        return visib_sparse(fm, kernel=self.kernel) if self.kernel else super().keep(fm, timings)
+        return visib_sparse(fm, kernel=self.kernel) if self.kernel else super().visible(fm, timings)
 
 
 def _labelled(cases, size: int) -> list:
@@ -81,7 +81,7 @@ def _rates(attack: CascadeAttack, labelled: list) -> dict:
     """Table 2's rates of one visibility step on labelled feature maps."""
     counts = np.zeros(len(COUNT_KEYS), np.int64)
     for fm, labels in labelled:
-        counts += label_counts(labels, attack.keep(attack.restrict(fm), {}))
+        counts += label_counts(labels, attack.visible(attack.restrict(fm), {}))
     return visib_rates(counts)
 
 

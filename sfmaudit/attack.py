@@ -118,7 +118,7 @@ class ViewContext:
         if key not in self._points:
             fm = attack.restrict(self.rendered(key[0]))
             timings = self.timings if attack.stage == "main" else {}
-            self._points[key] = fm, attack.keep(fm, timings)
+            self._points[key] = fm, attack.visible(fm, timings)
         return self._points[key]
 
     def keypoints(self) -> CameraKeypoints | None:
@@ -252,7 +252,7 @@ class CascadeAttack:
             rgb=fm.rgb if "C" in self.attrs else None,
         )
 
-    def keep(self, fm: FeatureMap, timings: dict[str, float]) -> np.ndarray:
+    def visible(self, fm: FeatureMap, timings: dict[str, float]) -> np.ndarray:
         """Pixels whose point survives the visibility step."""
         start = time.perf_counter()
         if self.visibility == "net":

@@ -15,7 +15,7 @@ from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
 from .gate import DEFAULT_FAIL_ON
 from .metrics import names
 from .plan import Gate, ScanOptions
-from .strip import StripSpec
+from .strip import StripSpec, check_keep
 from .terminal import Ui, print_compare, print_scan
 from .viewpoints import DEFAULT_VIRTUAL
 
@@ -333,9 +333,10 @@ def _strip_spec(items: tuple[str, ...], keep: float, seed: int) -> StripSpec | N
     """--strip/--keep of `scan` as one spec, or None when nothing is stripped."""
     if not items and keep == 1.0:
         return None
-    if not 0 < keep <= 1:
-        message = f"keep fraction must be in (0, 1], got {keep:g}"
-        raise click.BadParameter(message, param_hint="'--keep'")
+    try:
+        check_keep(keep)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="'--keep'") from None
     try:
         return StripSpec.parse(items, keep=keep, seed=seed)
     except ValueError as e:

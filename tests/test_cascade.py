@@ -309,7 +309,7 @@ def test_visibility_mask_is_applied_before_coarsenet(sfm, models):
     cut = json.loads((models / "manifest.json").read_text())["models"][0]
     assert cut["net"] == "visib"
     timings: dict = {}
-    keep = attack.keep(fm, timings)
+    keep = attack.visible(fm, timings)
     near = fm.valid & (fm.depth < np.median(fm.depth[fm.valid]))
     far = fm.valid & ~near
     # The tiny VisibNet keeps exactly the nearer half; with ties at the cut both ways are fine.
@@ -326,8 +326,8 @@ def test_visibility_mask_is_applied_before_coarsenet(sfm, models):
 
 def test_threshold_moves_the_cut(sfm, models):
     fm = render_image(sfm, min(sfm.images), 128)
-    strict = _attack(sfm, models, threshold=0.999).keep(fm, {})
-    lenient = _attack(sfm, models, threshold=0.001).keep(fm, {})
+    strict = _attack(sfm, models, threshold=0.999).visible(fm, {})
+    lenient = _attack(sfm, models, threshold=0.001).visible(fm, {})
     assert strict.sum() <= lenient.sum()
     assert (strict & ~lenient).sum() == 0
 
@@ -336,7 +336,7 @@ def test_threshold_moves_the_cut(sfm, models):
 def test_other_visibility_modes(sfm, models, mode):
     attack = _attack(sfm, models, visibility=mode)
     fm = render_image(sfm, min(sfm.images), 128)
-    keep = attack.keep(fm, {})
+    keep = attack.visible(fm, {})
     if mode == "none":
         assert (keep == fm.valid).all()
     else:
@@ -457,7 +457,7 @@ def test_a_whole_frame_of_any_size_goes_through_the_nets_and_comes_back_at_its_s
     crop = Crop.full(camera.width, camera.height, 100)  # 134x100: no multiple of 64
     fm = render(sfm, camera, image.cam_from_world, crop)
     attack = _attack(sfm, models, visibility="net")
-    keep = attack.keep(fm, {})
+    keep = attack.visible(fm, {})
     out = attack.run_on(fm, keep, {})
     assert fm.depth.shape == (100, 134) and out.shape == (100, 134, 3)
     # The coarse test net copies colour: a pixel holding a kept point comes back as its colour.
