@@ -7,20 +7,17 @@ import operator
 import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
 from .leak import bootstrap_ci
+from .metrics import METRICS, names
 
-# Per-camera metrics: the paper's scores, the leak scores (leak = SSIM-based, see leak.py) and
-# re-identification hits (1 when the reconstruction finds its photo in the top 1 / top 5).
-METRICS = ("ssim", "mae", "psnr")
-LEAK_METRICS = ("leak", "leak_mae", "reid", "reid_top1", "reid_top5")
-ALL_METRICS = METRICS + LEAK_METRICS
 # upper/lower: the bounds of the confidence interval of the mean over the sampled cameras.
 AGGREGATES = ("mean", "median", "worst", "upper", "lower")
-# Which direction means "more of the scene leaked": structure and signal up, error down.
-LEAK_HIGH = {"ssim": True, "psnr": True, "mae": False} | {m: True for m in LEAK_METRICS}
+# What a threshold may name: lower is reported, not gated on (the gate reads the leaking side).
+GATED = ("mean", "median", "worst", "upper")
 # The default gate is on the leak, not on the photo, calibrated in bench/results/leak.md
 # against controls on 40 real and synthetic cameras: a photo blurred by sigma 8 px (at 256 px,
 # the scene's layout and colours still recognisable) leaks 0.18 on average, sigma 16 (barely
@@ -36,11 +33,18 @@ _OPS: dict[str, Callable[[float, float], bool]] = {
     ">": operator.gt,
     "<": operator.lt,
 }
-_EXPR = re.compile(
-    r"^\s*(?:(mean|median|worst|upper)_)?(ssim|mae|psnr|leak_mae|leak|reid_top1|reid_top5|reid)"
-    r"\s*(>=|<=|>|<)\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*$",
-    re.IGNORECASE,  # `SSIM>0.5` is how people write it
-)
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+@cache
+def _grammar(metrics: tuple[str, ...]) -> re.Pattern:
+    """`[mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER` over these metric names."""
+    prefix = "|".join(GATED)
+    metric = "|".join(re.escape(m) for m in metrics)
+    return re.compile(
+        rf"^\s*(?:({prefix})_)?({metric})\s*(>=|<=|>|<)\s*({_NUMBER})\s*$",
+        re.IGNORECASE,  # `SSIM>0.5` is how people write it
+    )
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,7 @@ class Threshold:
     @classmethod
     def parse(cls, text: str) -> Threshold:
         """Parse `[mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER`; bare means mean."""
-        match = _EXPR.match(text)
+        match = _grammar(names()).match(text)
         if not match:
             raise ValueError(
                 f"bad threshold {text!r}: want e.g. leak>0.15, upper_leak>0.15, reid>0.5, "
@@ -131,20 +135,19 @@ def aggregate(
     if not scored:
         return Aggregate(len(results), 0, values, worst_camera)
     values = {a: {} for a in AGGREGATES}
-    for metric in ALL_METRICS:
+    for metric in names():
         have = [(name, m[metric]) for name, m in scored if m.get(metric) is not None]
         if not have:
             continue
         column = np.array([v for _, v in have], np.float64)
-        pick = int(np.argmax(column) if LEAK_HIGH[metric] else np.argmin(column))
+        higher_leaks = METRICS[metric].higher_leaks
+        pick = int(np.argmax(column) if higher_leaks else np.argmin(column))
         lo, hi = bootstrap_ci(column, seed, population)
         values["mean"][metric] = float(column.mean())
         values["median"][metric] = float(np.median(column))
         values["worst"][metric] = float(column[pick])
         # The bound on the leaking side: an error metric leaks more when it is lower.
-        values["upper"][metric], values["lower"][metric] = (
-            (hi, lo) if LEAK_HIGH[metric] else (lo, hi)
-        )
+        values["upper"][metric], values["lower"][metric] = (hi, lo) if higher_leaks else (lo, hi)
         worst_camera[metric] = have[pick][0]
     key = "leak" if "leak" in worst_camera else "ssim"
     name = worst_camera[key]

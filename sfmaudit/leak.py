@@ -9,6 +9,7 @@ perfect reconstruction that the attack closes:
 
     leak_ssim = (ssim - ssim_ref) / (1 - ssim_ref)      leak_mae = (mae_ref - mae) / mae_ref
 
+and so for every image metric that names a leak form (metrics.py), towards its `perfect` value.
 0 for a no-information guess, 1 for the photo itself. An attacker may use any attack its
 attributes allow, the references included, so a camera's leak is the best over all of them
 (never below 0), and removing an attribute can never raise it.
@@ -16,15 +17,18 @@ attributes allow, the references included, so a camera's leak is the best over a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .metrics import IMAGE, LEAK, METRICS, Metric, of_kind
 from .scores import Scores, Target, score_flat
 
 GREY = 0.5
 CI_LEVEL = 0.95
 CI_RESAMPLES = 2000
+SHOWN = "ssim"  # the metric that picks the reference shown beside the reconstruction
 
 
 @dataclass(frozen=True)
@@ -40,7 +44,7 @@ class Candidate:
 class Reference:
     """The best no-information guesses at one camera, per metric."""
 
-    scores: Scores  # best SSIM, best (lowest) MAE, best PSNR over the references
+    scores: Scores  # per image metric, the best over the references (best SSIM, lowest MAE, ...)
     guess: dict[str, str]  # metric -> which reference reached it
     best: str  # the reference with the highest SSIM (shown beside the reconstruction)
 
@@ -51,25 +55,34 @@ class Reference:
 
 @dataclass(frozen=True)
 class Leak:
-    """Baseline-relative scores of one camera: the best over every allowed attack."""
+    """Baseline-relative scores of one camera: the best over every allowed attack.
 
-    ssim: float
-    mae: float
-    attack: dict[str, str]  # metric -> the candidate that reached it
+    Keyed by image metric (`leak.ssim` is the gate's `leak`, `leak.mae` its `leak_mae`).
+    """
+
+    values: dict[str, float]  # image metric -> its leak
+    attack: dict[str, str]  # image metric -> the candidate that reached it
+
+    def __getattr__(self, name: str) -> float:
+        """The leak by one image metric, e.g. `leak.ssim`."""
+        # Through __dict__: while unpickling, `values` is not set yet and must not recurse.
+        try:
+            return self.__dict__["values"][name]
+        except KeyError:
+            raise AttributeError(f"no leak by {name!r}") from None
 
     def to_dict(self) -> dict:
         """JSON-ready form."""
-        return {"ssim": self.ssim, "mae": self.mae, "attack": dict(self.attack)}
+        return {**self.values, "attack": dict(self.attack)}
 
 
 def raise_to(mine: Leak, theirs: Leak, label: str) -> Leak:
     """`mine`, raised per metric to `theirs` (from the variant `label` the attacker also has)."""
-    ssim, mae, attack = mine.ssim, mine.mae, dict(mine.attack)
-    if theirs.ssim > ssim:
-        ssim, attack["ssim"] = theirs.ssim, f"{theirs.attack['ssim']} ({label})"
-    if theirs.mae > mae:
-        mae, attack["mae"] = theirs.mae, f"{theirs.attack['mae']} ({label})"
-    return Leak(ssim, mae, attack)
+    values, attack = dict(mine.values), dict(mine.attack)
+    for name, value in theirs.values.items():
+        if value > values.get(name, -math.inf):
+            values[name], attack[name] = value, f"{theirs.attack[name]} ({label})"
+    return Leak(values, attack)
 
 
 def better_reid(mine: dict, theirs: dict) -> dict:
@@ -91,31 +104,46 @@ def reference_candidates(target: Target, colour: np.ndarray | None) -> list[Cand
 
 
 def reference_of(candidates: list[Candidate]) -> Reference:
-    """The stronger of the reference candidates, per metric."""
+    """The stronger of the reference candidates, per image metric by its direction."""
     refs = [c for c in candidates if c.kind == "reference"]
-    by_ssim = max(refs, key=lambda c: c.scores.ssim)
-    by_mae = min(refs, key=lambda c: c.scores.mae)
-    by_psnr = max(refs, key=lambda c: c.scores.psnr)
-    best = Scores(mae=by_mae.scores.mae, ssim=by_ssim.scores.ssim, psnr=by_psnr.scores.psnr)
-    guess = {"ssim": by_ssim.name, "mae": by_mae.name, "psnr": by_psnr.name}
-    return Reference(best, guess, by_ssim.name)
+    picks = {m.name: _strongest(refs, m) for m in of_kind(IMAGE)}
+    best = Scores(**{name: c.scores[name] for name, c in picks.items()})
+    return Reference(best, {name: c.name for name, c in picks.items()}, picks[SHOWN].name)
 
 
-def relative(scores: Scores, reference: Reference) -> tuple[float, float]:
-    """(leak_ssim, leak_mae) of one guess: the share of the reference's gap to the photo closed."""
-    ssim_gap = 1 - reference.scores.ssim
-    ssim = (scores.ssim - reference.scores.ssim) / ssim_gap if ssim_gap > 1e-12 else 0.0
-    mae_gap = reference.scores.mae
-    mae = (mae_gap - scores.mae) / mae_gap if mae_gap > 1e-12 else 0.0
-    return float(ssim), float(mae)
+def _strongest(candidates: list[Candidate], metric: Metric) -> Candidate:
+    """The candidate that leaks most by `metric` (the first of equals)."""
+    pick = max if metric.higher_leaks else min
+    return pick(candidates, key=lambda c: c.scores[metric.name])
+
+
+def relative(scores: Scores, reference: Reference) -> dict[str, float]:
+    """Leak of one guess per image metric with a leak form: the share of the gap closed."""
+    return {
+        m.of: _closed(METRICS[m.of], scores[m.of], reference.scores[m.of]) for m in of_kind(LEAK)
+    }
+
+
+def _closed(metric: Metric, value: float, reference: float) -> float:
+    """The share of the gap from `reference` to the photo's own value that `value` closes."""
+    if metric.higher_leaks:
+        gap, gained = metric.perfect - reference, value - reference
+    else:
+        gap, gained = reference - metric.perfect, reference - value
+    return float(gained / gap) if gap > 1e-12 else 0.0
 
 
 def best_leak(candidates: list[Candidate], reference: Reference) -> Leak:
     """The camera's leak: the best candidate per metric (references included, so it is >= 0)."""
-    rel = [(c.name, *relative(c.scores, reference)) for c in candidates]
-    by_ssim = max(rel, key=lambda r: r[1])
-    by_mae = max(rel, key=lambda r: r[2])
-    return Leak(max(0.0, by_ssim[1]), max(0.0, by_mae[2]), {"ssim": by_ssim[0], "mae": by_mae[0]})
+    rel = [(c.name, relative(c.scores, reference)) for c in candidates]
+    best = {m.of: _most(rel, m.of) for m in of_kind(LEAK)}
+    values = {name: max(0.0, value) for name, (_, value) in best.items()}
+    return Leak(values, {name: candidate for name, (candidate, _) in best.items()})
+
+
+def _most(rel: list[tuple[str, dict[str, float]]], name: str) -> tuple[str, float]:
+    """The candidate with the highest leak by `name` (the first of equals), and that leak."""
+    return max(((candidate, leaks[name]) for candidate, leaks in rel), key=lambda r: r[1])
 
 
 def bootstrap_ci(

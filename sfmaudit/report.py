@@ -24,8 +24,9 @@ from jinja2 import Environment, FileSystemLoader, StrictUndefined
 
 from . import __version__, data_dir
 from .errors import InputError
-from .gate import METRICS, Aggregate, Threshold, aggregate, finite, judge
+from .gate import Aggregate, Threshold, aggregate, finite, judge
 from .leak import CI_LEVEL, better_reid, raise_to
+from .metrics import IMAGE, LEAK, of_kind
 from .plan import ScanPlan, Variant
 from .results import CameraResult
 from .sfmmap import map_facts
@@ -228,7 +229,7 @@ def leak_block(agg: Aggregate, results: list[CameraResult]) -> dict:
                 "median": finite(agg.value("median", metric)),
                 "worst": finite(agg.value("worst", metric)),
             }
-            for name, metric in (("ssim", "leak"), ("mae", "leak_mae"))
+            for name, metric in ((m.of, m.name) for m in of_kind(LEAK))
         },
         "reid": reid,
     }
@@ -269,7 +270,7 @@ def rank_variants(records: list[dict], require_recall: float | None = None) -> N
     base = records[0]
     for rec in records:
         rec["delta"] = {}
-        for metric in (*METRICS, "leak", "leak_mae"):
+        for metric in (m.name for m in of_kind(IMAGE, LEAK)):
             a, b = _mean(rec, metric), _mean(base, metric)
             rec["delta"][metric] = None if a is None or b is None else a - b
         removed = rec["delta"]["leak"]
@@ -440,11 +441,11 @@ def _suite(
             fail = ET.SubElement(
                 case, "failure", type="leak", message=_xml_text("; ".join(cam["gate_failures"]))
             )
-            scores = cam["scores"]
-            fail.text = _xml_text(
-                f"{cam['name']}: SSIM {scores['ssim']:.4f}, MAE {scores['mae']:.4f}, "
-                f"PSNR {scores['psnr'] if scores['psnr'] is not None else 'inf'} dB"
-            )
+            shown = [
+                " ".join([m.heading, _fmt(cam["scores"].get(m.name), 4), m.unit]).rstrip()
+                for m in of_kind(IMAGE)
+            ]
+            fail.text = _xml_text(f"{cam['name']}: {', '.join(shown)}")
     # The aggregate gate decides the exit code; it gets its own case so CI shows why.
     case = ET.SubElement(suite, "testcase", classname=_xml_text(classname), name="aggregate gate")
     if record["verdict"] == "leak":
@@ -656,18 +657,18 @@ def _leak(camera: dict) -> float | None:
 
 
 def scan_plot(record: dict, thresholds: tuple[Threshold, ...]) -> dict:
-    """Leak-per-camera plot of one variant."""
+    """Leak-per-camera plot of one variant, with the image metrics the tables list."""
     labels = [c["name"] for c in record["cameras"]]
-    return camera_plot(
-        labels, [(record["label"], [_leak(c) for c in record["cameras"]])], thresholds
-    )
+    series = [(record["label"], [_leak(c) for c in record["cameras"]])]
+    # The templates' one view of the registry: their metric columns.
+    return {**camera_plot(labels, series, thresholds), "metrics": of_kind(IMAGE)}
 
 
 def compare_plot(records: list[dict], thresholds: tuple[Threshold, ...]) -> dict:
-    """Leak-per-camera plot, one line per variant."""
+    """Leak-per-camera plot, one line per variant, with the image metrics the tables list."""
     labels = [c["name"] for c in records[0]["cameras"]]
     series = [(r["label"], [_leak(c) for c in r["cameras"]]) for r in records]
-    return camera_plot(labels, series, thresholds)
+    return {**camera_plot(labels, series, thresholds), "metrics": of_kind(IMAGE)}
 
 
 def views_for_report(views: list[View]) -> dict:

@@ -8,6 +8,7 @@ import numpy as np
 
 from .gate import Threshold, camera_failures, finite
 from .leak import Candidate, Leak, Reference
+from .metrics import LEAK, REID, of_kind
 from .scores import Scores
 from .viewpoints import View
 
@@ -36,7 +37,7 @@ class CameraResult:
             return None
         out = self.scores.to_dict()
         if self.leak is not None:
-            out |= {"leak": self.leak.ssim, "leak_mae": self.leak.mae}
+            out |= {m.name: self.leak.values[m.of] for m in of_kind(LEAK)}
         if self.reid is not None:
             out |= reid_metrics(self.reid)
         return out
@@ -64,16 +65,8 @@ class CameraResult:
 
 
 def reid_metrics(reid: dict) -> dict[str, float]:
-    """Gate values of one camera's re-identification: hits, and the top-1 hit above chance.
-
-    `reid` is the hit rescaled like the leak score: 1 when re-identified, -c/(1-c) when not
-    (c: this camera's chance), so its mean over cameras is 0 at chance and 1 when every
-    reconstruction finds its photo first.
-    """
-    chance = reid["chance_top1"]
-    hit = float(reid["hit_top1"])
-    lift = (hit - chance) / (1 - chance) if chance < 1 else 0.0
-    return {"reid": lift, "reid_top1": hit, "reid_top5": float(reid["hit_top5"])}
+    """Gate values of one camera's re-identification (`reid`: top-1 above chance, see metrics)."""
+    return {m.name: m.read(reid) for m in of_kind(REID)}
 
 
 def _scores_dict(scores: Scores | None) -> dict | None:

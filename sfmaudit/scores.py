@@ -1,8 +1,13 @@
-"""Reconstruction quality against the source photo, on exactly the window the feature map covers."""
+"""Reconstruction quality against the source photo, on exactly the window the feature map covers.
+
+`score` and `score_flat` give a guess's value by every image metric of the registry
+(metrics.py); this module holds the photo's shared statistics (`Target`), what one guess shares
+between its metrics (`Guess`) and the kernels of the built-in metrics: SSIM, MAE and PSNR.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
@@ -16,17 +21,38 @@ _ASPECT_TOL = 0.01
 PSNR_CAP = 100.0  # dB for a pixel-exact match, so summaries stay finite JSON
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False, repr=False)
 class Scores:
-    """MAE and SSIM on RGB in [0, 1], PSNR in dB (at most PSNR_CAP)."""
+    """One guess's value by every image metric: `scores.ssim` or `scores["ssim"]`.
 
-    mae: float
-    ssim: float
-    psnr: float
+    MAE and SSIM on RGB in [0, 1], PSNR in dB (at most PSNR_CAP); see metrics.py for the rest.
+    """
+
+    values: dict[str, float]
+
+    def __init__(self, **values: float):
+        object.__setattr__(self, "values", values)
+
+    def __getattr__(self, name: str) -> float:
+        """A metric's value as an attribute, e.g. `scores.mae`."""
+        # Through __dict__: while unpickling, `values` is not set yet and must not recurse.
+        try:
+            return self.__dict__["values"][name]
+        except KeyError:
+            raise AttributeError(f"no metric {name!r} in these scores") from None
+
+    def __getitem__(self, name: str) -> float:
+        """A metric's value by name."""
+        return self.values[name]
 
     def to_dict(self) -> dict[str, float]:
-        """Plain dict for JSON."""
-        return asdict(self)
+        """Plain dict for JSON: every image metric registered when it was scored."""
+        return dict(self.values)
+
+    def __repr__(self) -> str:
+        """`Scores(ssim=..., mae=..., psnr=...)`, as they are built."""
+        values = ", ".join(f"{name}={value!r}" for name, value in self.values.items())
+        return f"Scores({values})"
 
 
 # scikit-image's structural_similarity defaults (Wang et al.'s constants, a 7x7 uniform
@@ -77,6 +103,22 @@ class Target:
         return self.var + np.float32(_C2)
 
 
+@dataclass(frozen=True, eq=False)
+class Guess:
+    """One guess at the photo as the image metrics see it, with what they share computed once."""
+
+    image: np.ndarray  # (H, W, 3) float32 in [0, 1], read-only (a flat guess: a broadcast view)
+    target: Target
+    colour: np.ndarray | None = None  # a flat guess's (1, 1, 3) float32 colour (the fast paths)
+
+    @cached_property
+    def errors(self) -> tuple[float, float]:
+        """Mean absolute and mean squared error against the photo (MAE and PSNR share them)."""
+        diff = self.image - self.target.image
+        mse = _mean(np.square(diff))
+        return _mean(np.abs(diff, out=diff)), mse
+
+
 def _crop_mean(ssim_map: np.ndarray) -> float:
     """Mean of an SSIM map without the window's radius at the border (as scikit-image)."""
     return _mean(ssim_map[_PAD:-_PAD, _PAD:-_PAD])
@@ -87,25 +129,9 @@ def _mean(values: np.ndarray) -> float:
     return float(values.mean(dtype=np.float64))
 
 
-def _finish(mae: float, mse: float, ssim: float) -> Scores:
-    """Scores from the error sums; an exact match gets PSNR_CAP."""
-    psnr = PSNR_CAP if mse <= 0 else min(PSNR_CAP, float(10 * np.log10(1 / mse)))
-    return Scores(mae=mae, ssim=ssim, psnr=psnr if mae > 0 else PSNR_CAP)
-
-
-def _errors(x: np.ndarray, target: Target) -> tuple[float, float]:
-    """Mean absolute and mean squared error of `x` against the photo."""
-    diff = x - target.image
-    mse = _mean(np.square(diff))
-    return _mean(np.abs(diff, out=diff)), mse
-
-
-def score(pred: np.ndarray, target: np.ndarray | Target) -> Scores:
-    """Scores of an (H, W, 3) reconstruction in [0, 1] against the target in [0, 1]."""
-    target = target if isinstance(target, Target) else Target.of(target)
-    if pred.shape != target.shape:
-        raise ValueError(f"shape mismatch: {pred.shape} vs {target.shape}")
-    x = np.clip(pred, 0, 1, dtype=np.float32)
+def ssim(guess: Guess) -> float:
+    """Mean SSIM of the guess, from box filters over it and the photo's shared statistics."""
+    x, target = guess.image, guess.target
     ux = _box(x)
     uxx, uxy = _box(x * x), _box(x * target.image)
     # SSIM = (2 ux uy + C1)(2 σxy + C2) / ((ux² + uy² + C1)(σx² + σy² + C2)), each factor
@@ -124,19 +150,56 @@ def score(pred: np.ndarray, target: np.ndarray | Target) -> Scores:
     ux += target.mean_sq_c1
     ux *= uxx  # the denominator
     luminance /= ux
-    return _finish(*_errors(x, target), _crop_mean(luminance))
+    return _crop_mean(luminance)
 
 
-def score_flat(colour: np.ndarray, target: Target) -> Scores:
-    """Scores of a flat image of one RGB colour in [0, 1]: no variance, so no filtering."""
-    c = np.clip(np.asarray(colour, np.float64), 0, 1).astype(np.float32).reshape(1, 1, 3)
+def ssim_flat(guess: Guess) -> float:
+    """Mean SSIM of a flat guess: it has no variance, so no filtering."""
+    c, target = guess.colour, guess.target
     ssim_map = target.mean * (2 * c)
     ssim_map += np.float32(_C1)
     ssim_map *= np.float32(_C2)
     den = target.mean_sq_c1 + c * c
     den *= target.var_c2
     ssim_map /= den
-    return _finish(*_errors(np.broadcast_to(c, target.shape), target), _crop_mean(ssim_map))
+    return _crop_mean(ssim_map)
+
+
+def mae(guess: Guess) -> float:
+    """Mean absolute error on RGB in [0, 1]."""
+    return guess.errors[0]
+
+
+def psnr(guess: Guess) -> float:
+    """PSNR in dB on RGB in [0, 1]; an exact match gets PSNR_CAP."""
+    absolute, squared = guess.errors
+    if not (absolute > 0 and squared > 0):
+        return PSNR_CAP
+    return min(PSNR_CAP, float(10 * np.log10(1 / squared)))
+
+
+def score(pred: np.ndarray, target: np.ndarray | Target) -> Scores:
+    """Scores of an (H, W, 3) reconstruction in [0, 1] against the target in [0, 1]."""
+    target = target if isinstance(target, Target) else Target.of(target)
+    if pred.shape != target.shape:
+        raise ValueError(f"shape mismatch: {pred.shape} vs {target.shape}")
+    x = np.clip(pred, 0, 1, dtype=np.float32)
+    x.flags.writeable = False  # shared by every metric: none may change it for the next
+    return _measure(Guess(x, target))
+
+
+def score_flat(colour: np.ndarray, target: Target) -> Scores:
+    """Scores of a flat image of one RGB colour in [0, 1], by each metric's fast path."""
+    c = np.clip(np.asarray(colour, np.float64), 0, 1).astype(np.float32).reshape(1, 1, 3)
+    return _measure(Guess(np.broadcast_to(c, target.shape), target, c))
+
+
+def _measure(guess: Guess) -> Scores:
+    """The guess by every registered image metric."""
+    # metrics.py registers this module's kernels, so it imports this module: read it here.
+    from .metrics import IMAGE, of_kind
+
+    return Scores(**{m.name: m.measure(guess) for m in of_kind(IMAGE)})
 
 
 def read_bgr(path: Path) -> np.ndarray:

@@ -25,6 +25,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from .metrics import IMAGE, of_kind
 from .plan import Variant
 from .report import kept_recall
 
@@ -119,6 +120,11 @@ def _metric(value: float | None, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
+def _values(row: dict) -> list[str]:
+    """Cells of the leak and of every image metric, from a metric -> value dict."""
+    return [_metric(row.get("leak"))] + [_metric(row.get(m.name), m.digits) for m in of_kind(IMAGE)]
+
+
 def _ci(block: dict | None) -> str:
     """'0.21 [0.15, 0.27]' for a leak block, a dash when absent."""
     if not block:
@@ -146,26 +152,14 @@ def print_scan(ui: Ui, summary: dict) -> None:
     agg = summary["aggregate"]
     table = Table(title=Text(f"sfmaudit scan — {_safe(summary['map']['source'])}"))
     table.add_column("")
-    for name in ("leak", "SSIM", "MAE", "PSNR"):
-        table.add_column(name, justify="right")
+    table.add_column("leak", justify="right")
+    for m in of_kind(IMAGE):
+        table.add_column(m.heading, justify="right")
     for which in ("mean", "median"):
-        row = agg[which]
-        table.add_row(
-            which,
-            _metric(row.get("leak")),
-            _metric(row.get("ssim")),
-            _metric(row.get("mae")),
-            _metric(row.get("psnr"), 2),
-        )
+        table.add_row(which, *_values(agg[which]))
     most = agg.get("most_leaking")
     if most:
-        table.add_row(
-            Text(f"most leaking: {_safe(most['camera'])}"),
-            _metric(most.get("leak")),
-            _metric(most.get("ssim")),
-            _metric(most.get("mae")),
-            _metric(most.get("psnr"), 2),
-        )
+        table.add_row(Text(f"most leaking: {_safe(most['camera'])}"), *_values(most))
     ui.human.print(table)
     leak = summary["leak"]
     ui.human.print(Text(f"mean leak {_ci(leak['ssim'])} ({leak['ci_level']:.0%} interval)"))

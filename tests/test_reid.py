@@ -14,7 +14,6 @@ import pytest
 from conftest import EXAMPLE, REPO, load
 
 from sfmaudit.cascade import load_manifest, sha256_file
-from sfmaudit.errors import InputError
 from sfmaudit.embedding import (
     ReidNet,
     chance_top_k,
@@ -26,6 +25,7 @@ from sfmaudit.embedding import (
     reid_rank,
     reid_rates,
 )
+from sfmaudit.errors import InputError
 from sfmaudit.render import Crop
 from sfmaudit.scores import read_bgr
 from sfmaudit.sfmmap import MapImage, SfmMap

@@ -30,8 +30,6 @@ VARIANTS = {"z": ("z",), "zC": ("z", "C"), "zD": ("z", "D"), "zDC": ("z", "D", "
 FULL = ("z", "D", "C")
 
 
-
-
 def in_channels(attrs: tuple[str, ...]) -> int:
     """Channels of `FeatureMap.channels(attrs)`."""
     return sum(ATTR_CHANNELS[a] for a in attrs)
