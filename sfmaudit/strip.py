@@ -35,14 +35,21 @@ class Strip(Protocol):
     def apply(self, sfm: SfmMap) -> SfmMap:
         """The map without what it strips."""
 
+    def release(self, edits: ReleaseEdits) -> ReleaseEdits:
+        """What it changes in the files a release ships (the reader writes them)."""
+
 
 @dataclass(frozen=True)
 class DropAttribute:
-    """Removes an attribute: colour, descriptors (and with them keypoint shapes), or shapes."""
+    """Removes an attribute: colour, descriptors (and with them keypoint shapes), or shapes.
+
+    `edits`: the `ReleaseEdits` flags it sets in the written release.
+    """
 
     token: str
     label: str
     removes: frozenset[str]
+    edits: frozenset[str] = frozenset()
     alters: bool = False
     order: int = 1
 
@@ -52,8 +59,9 @@ class DropAttribute:
         return self.token
 
     def covers(self, other: Strip) -> bool:
-        """Another attribute strip whose attributes are among its own."""
-        return not other.alters and other.removes <= self.removes
+        """A strip that removes some of the attributes it removes (nothing: not an attribute
+        strip, e.g. a subsample)."""
+        return bool(other.removes) and other.removes <= self.removes
 
     def apply(self, sfm: SfmMap) -> SfmMap:
         """The map without the attribute."""
@@ -65,6 +73,10 @@ class DropAttribute:
         if "K" in self.removes:
             out = replace(out, keypoints=None)
         return out
+
+    def release(self, edits: ReleaseEdits) -> ReleaseEdits:
+        """Its flags set."""
+        return replace(edits, **dict.fromkeys(self.edits, True))
 
 
 @dataclass(frozen=True)
@@ -99,10 +111,51 @@ class Subsample:
             out = replace(out, keypoints=replace(out.keypoints, observed_only=True))
         return out
 
+    def release(self, edits: ReleaseEdits) -> ReleaseEdits:
+        """Only the kept points' observed keypoints keep their descriptors."""
+        return replace(edits, observed_only=True)
 
-COLOR = DropAttribute("color", "no color", frozenset("C"))
-SIFT = DropAttribute("sift", "no sift", frozenset("DK"))
-KEYPOINTS = DropAttribute("keypoints", "no keypoints", frozenset("K"))
+
+@dataclass(frozen=True)
+class DropUnmatched:
+    """Keeps the shapes of observed keypoints and drops the keypoints no 3D point uses.
+
+    What `--strip keypoints` does beside dropping the shapes: apart, it bounds what shapes
+    inferred from context (the paper's setting) can reach.
+    """
+
+    token: str = "unmatched"
+    label: str = "no unmatched keypoints"
+    removes: frozenset[str] = frozenset("U")
+    alters: bool = True  # the release attack reads fewer keypoints: no image may be shared
+    order: int = 1
+
+    @property
+    def fingerprint(self) -> str:
+        """The token: it has no parameters."""
+        return self.token
+
+    def covers(self, other: Strip) -> bool:
+        """Itself only."""
+        return other.fingerprint == self.fingerprint
+
+    def apply(self, sfm: SfmMap) -> SfmMap:
+        """The map whose keypoint store serves only observed keypoints."""
+        if sfm.keypoints is None:
+            return sfm
+        return replace(sfm, keypoints=replace(sfm.keypoints, observed_only=True))
+
+    def release(self, edits: ReleaseEdits) -> ReleaseEdits:
+        """Only observed keypoints keep their rows."""
+        return replace(edits, observed_only=True)
+
+
+COLOR = DropAttribute("color", "no color", frozenset("C"), frozenset({"drop_color"}))
+SIFT = DropAttribute("sift", "no sift", frozenset("DKU"), frozenset({"drop_descriptors"}))
+KEYPOINTS = DropAttribute(
+    "keypoints", "no keypoints", frozenset("KU"), frozenset({"drop_shapes", "observed_only"})
+)
+UNMATCHED = DropUnmatched()
 
 # token -> the step it names (hloc-style: one line per strip); `keep=F` is parsed apart.
 STRIPS: dict[str, Strip] = {
@@ -112,6 +165,7 @@ STRIPS: dict[str, Strip] = {
     "descriptors": SIFT,
     "keypoints": KEYPOINTS,
     "geometry": KEYPOINTS,
+    "unmatched": UNMATCHED,
 }
 
 
@@ -315,15 +369,10 @@ def write_stripped(sfm: SfmMap, spec: StripSpec, out: Path, force: bool = False)
         raise ValueError("the map has no source files to strip")
     _check_output(out, sfm, force)
     stripped = strip(sfm, spec)
-    edits = ReleaseEdits(
-        point3D_ids=stripped.point3D_ids,
-        # A map whose points share one colour carries none (sfmmap): it too ships black.
-        drop_color=spec.color or stripped.rgb is None,
-        drop_descriptors=spec.sift,
-        drop_shapes=spec.keypoints,
-        # A subsample, and a release without keypoint shapes, ship only observed keypoints.
-        observed_only=spec.keep < 1 or spec.keypoints,
-    )
+    # A map whose points share one colour carries none (sfmmap): it too ships black.
+    edits = ReleaseEdits(stripped.point3D_ids, stripped.rgb is None, False, False, False)
+    for step in spec.steps:
+        edits = step.release(edits)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".sfmaudit-strip-", dir=out.parent))
     try:
