@@ -23,11 +23,11 @@ from typing import Any
 
 import numpy as np
 
+from .embedding import ReidNet
 from .errors import InputError
 from .keypoints import ArrayKeypoints
 from .models import DEFAULT_MODELS, MANIFEST, SessionCache, default_models_dir, sha256_file
 from .plan import Gate, ScanOptions, ScanPlan, open_decoder, variant
-from .embedding import ReidNet
 from .reidentify import Gallery
 from .results import CameraResult
 from .scan import THUMB, scan_one_view

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
 from .embedding import (
     ReidNet,
     chance_top_k,
@@ -22,6 +21,7 @@ from .embedding import (
     gallery_rows,
     reid_rank,
 )
+from .errors import InputError
 from .sfmmap import SfmMap
 
 

@@ -38,9 +38,9 @@ import torch.nn.functional as F
 from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
+from ..embedding import REID_KEY, preprocess, reid_rank
 from ..models import ort_session
 from ..models import sha256_file as sha256
-from ..embedding import REID_KEY, preprocess, reid_rank
 from ..scores import read_bgr
 from .losses import load_efficientnet_lite0
 
