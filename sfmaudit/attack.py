@@ -414,6 +414,7 @@ ATTACKS: dict[str, Callable[[PlanContext], list[Attack]]] = {
     "cascade": _subsets,
     "patches": _patches,
     "geometry": _geometry,
+    "composite": _composite,
     "references": _references,
 }
 

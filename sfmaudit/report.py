@@ -314,17 +314,20 @@ def dominate(variants: tuple[Variant, ...], results: list[list[CameraResult]]) -
     """Raise each variant's camera leak to that of every variant it holds (it can run them).
 
     Removing an attribute can then never raise the leak: `compare` ranks what stripping buys.
+    Each is raised from the others' own leaks, so a label names the variant where the attack
+    ran (holding is transitive: every variant a held one holds is held too).
     """
+    own = [[(r.leak, r.reid) for r in rows] for rows in results]
     for i, holder in enumerate(variants):
         for j, held in enumerate(variants):
             if i == j or not holder.holds(held):
                 continue
-            for mine, theirs in zip(results[i], results[j], strict=True):
-                if mine.leak is None or theirs.leak is None:
+            for mine, (leak, reid) in zip(results[i], own[j], strict=True):
+                if mine.leak is None or leak is None:
                     continue
-                mine.leak = raise_to(mine.leak, theirs.leak, held.label)
-                if mine.reid is not None and theirs.reid is not None:
-                    mine.reid = better_reid(mine.reid, theirs.reid)
+                mine.leak = raise_to(mine.leak, leak, held.label)
+                if mine.reid is not None and reid is not None:
+                    mine.reid = better_reid(mine.reid, reid)
 
 
 def summarise(
