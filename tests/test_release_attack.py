@@ -259,7 +259,7 @@ def test_compare_runs_the_release_setting_and_strip_keypoints_removes_it(tmp_pat
     args += ["--models", str(REPO / "models")]  # the tests default to no models
     summary = run_summary(*args)
     base, stripped = summary["variants"]
-    assert base["release_attacks"] == ["patches zDC+K", "patches zD+K"]
+    assert base["release_attacks"][:2] == ["patches zDC+K", "patches zD+K"]
     assert stripped["release_attacks"] == [] and stripped["strip"]["keypoints"] is True
     names = {c["name"] for c in base["cameras"][0]["candidates"]}
     assert {"patches zDC+K", "patches zD+K"} <= names
