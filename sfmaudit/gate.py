@@ -91,6 +91,23 @@ def parse_gate(exprs: Iterable[str]) -> tuple[Threshold, ...]:
 
 
 @dataclass(frozen=True)
+class Gate:
+    """The `--fail-on` thresholds in force, and whether they are the defaults."""
+
+    thresholds: tuple[Threshold, ...]
+    defaults: bool
+
+    @classmethod
+    def parse(cls, values: tuple[str, ...]) -> Gate:
+        """The gate of `--fail-on` values (the defaults when none); ValueError if malformed."""
+        return cls(parse_gate(values or DEFAULT_FAIL_ON), not values)
+
+    def to_dict(self) -> dict:
+        """The gate as given, for summary.json."""
+        return {"fail_on": [t.text for t in self.thresholds], "defaults": self.defaults}
+
+
+@dataclass(frozen=True)
 class Aggregate:
     """Mean, median, worst (most leaking) and the mean's interval, per metric, over the cameras."""
 

@@ -22,7 +22,7 @@ from .attack import (
     planned_attacks,
 )
 from .cascade import SessionCache, default_models_dir, load_manifest, parse_attrs
-from .gate import DEFAULT_FAIL_ON, Threshold, parse_gate
+from .gate import Gate  # noqa: F401 (re-exported: plans carry one)
 from .leak import mean_colour
 from .patches import PatchDecoder, load_decoder_entry
 from .reidentify import Gallery, open_gallery
@@ -50,23 +50,6 @@ class ScanOptions:
     frame: str = "full"  # "full": the whole image; "centre": the paper's central square
     reid: bool = True  # rank each reconstruction's photo among the map's photos
     time_budget: float | None = None  # seconds: scan cameras in spread order until it is spent
-
-
-@dataclass(frozen=True)
-class Gate:
-    """The `--fail-on` thresholds in force, and whether they are the defaults."""
-
-    thresholds: tuple[Threshold, ...]
-    defaults: bool
-
-    @classmethod
-    def parse(cls, values: tuple[str, ...]) -> Gate:
-        """The gate of `--fail-on` values (the defaults when none); ValueError if malformed."""
-        return cls(parse_gate(values or DEFAULT_FAIL_ON), not values)
-
-    def to_dict(self) -> dict:
-        """The gate as given, for summary.json."""
-        return {"fail_on": [t.text for t in self.thresholds], "defaults": self.defaults}
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,6 @@ from .plan import ScanPlan, Variant
 from .results import CameraResult
 from .sfmmap import map_facts
 from .strip import StripSpec
-from .viewpoints import View
 
 SCHEMA_SCAN = "sfmaudit.scan/2"
 SCHEMA_COMPARE = "sfmaudit.compare/2"
@@ -672,11 +671,3 @@ def compare_plot(records: list[dict], thresholds: tuple[Threshold, ...]) -> dict
     labels = [c["name"] for c in records[0]["cameras"]]
     series = [(r["label"], [_leak(c) for c in r["cameras"]]) for r in records]
     return {**camera_plot(labels, series, thresholds), "metrics": of_kind(IMAGE)}
-
-
-def views_for_report(views: list[View]) -> dict:
-    """Counts of viewpoint kinds."""
-    return {
-        "registered": sum(v.kind == "registered" for v in views),
-        "virtual": sum(v.kind == "virtual" for v in views),
-    }
