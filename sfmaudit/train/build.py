@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import tempfile
 import time
 from collections.abc import Iterator
@@ -23,6 +22,7 @@ import pycolmap
 from .. import database as db
 from ..colmap_io import read_points3D, read_reconstruction
 from ..errors import InputError
+from ..files import atomic_path, atomic_write
 
 CACHE_FORMAT = 1
 RETRY_BELOW = 0.6  # registered fraction under which mapping is retried with relaxed settings
@@ -188,20 +188,19 @@ def write_cache(model_dir: Path, database: Path, images_dir: Path, out: Path) ->
     ids = np.array(sorted(images), np.int64)
     poses = np.stack([np.asarray(images[i].cam_from_world().matrix()) for i in ids])
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "scene.tmp.npz"
-    np.savez_compressed(
-        tmp,
-        point3D_ids=points.point3D_ids,
-        xyz=points.xyz,
-        rgb=points.rgb,
-        track_offsets=points.track_offsets,
-        track_image_ids=points.track_image_ids.astype(np.int32),
-        track_point2D_idxs=points.track_point2D_idxs.astype(np.int32),
-        track_descriptors=_track_descriptors(database, rec, points),
-        image_ids=ids,
-        cam_from_world=poses,
-    )
-    os.replace(tmp, out / "scene.npz")
+    with atomic_path(out / "scene.npz") as tmp:
+        np.savez_compressed(
+            tmp,
+            point3D_ids=points.point3D_ids,
+            xyz=points.xyz,
+            rgb=points.rgb,
+            track_offsets=points.track_offsets,
+            track_image_ids=points.track_image_ids.astype(np.int32),
+            track_point2D_idxs=points.track_point2D_idxs.astype(np.int32),
+            track_descriptors=_track_descriptors(database, rec, points),
+            image_ids=ids,
+            cam_from_world=poses,
+        )
     lengths = np.diff(points.track_offsets)
     meta = {
         "format": CACHE_FORMAT,
@@ -229,9 +228,7 @@ def write_cache(model_dir: Path, database: Path, images_dir: Path, out: Path) ->
 
 def _finish(out: Path, meta: dict) -> None:
     """Write scene.json atomically: a scene counts as built once it exists."""
-    tmp = out / "scene.tmp.json"
-    tmp.write_text(json.dumps(meta, indent=1) + "\n")
-    os.replace(tmp, out / "scene.json")
+    atomic_write(out / "scene.json", json.dumps(meta, indent=1) + "\n")
 
 
 def is_built(out: Path, fingerprint: str | None = None) -> bool:

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from ..cascade import split_descriptors
+from ..files import atomic_write
 from ..models import sha256_file as sha256
 from .fit import FitConfig, load_checkpoint
 from .lean import Lean
@@ -213,10 +214,7 @@ def write_manifest(models_dir: Path, entries: list[dict]) -> Path:
     models.sort(key=lambda e: (("visib", "coarse", "refine").index(e["net"]), e["variant"]))
     # Other top-level entries (the re-identification net's "reid") are kept as they are.
     doc = current | MANIFEST_HEAD | {"models": models}
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(path)
-    return path
+    return atomic_write(path, json.dumps(doc, indent=2) + "\n")
 
 
 def store_fp16(path: Path) -> None:

@@ -39,6 +39,7 @@ from onnx import TensorProto, helper, numpy_helper
 from torch import nn
 
 from ..embedding import REID_KEY, preprocess, reid_rank
+from ..files import atomic_write
 from ..models import ort_session
 from ..models import sha256_file as sha256
 from ..scores import read_bgr
@@ -327,10 +328,7 @@ def write_manifest_key(models_dir: Path, key: str, entry: dict) -> Path:
     path = models_dir / "manifest.json"
     doc = json.loads(path.read_text()) if path.is_file() else {"format": 1, "models": []}
     doc[key] = entry
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(path)
-    return path
+    return atomic_write(path, json.dumps(doc, indent=2) + "\n")
 
 
 def write_model(module: Embedder, path: Path, weights: str) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
+from ..files import atomic_path
 from ..scores import score
 from .losses import Perceptual, adversarial, masked_bce, ssim_loss
 from .nets import FULL, VARIANTS, Discriminator, InversionNet, in_channels, variant_key
@@ -323,8 +324,8 @@ class Trainer:
         if self.disc is not None:
             ckpt |= {"disc": self.disc.state_dict(), "disc_opt": self.disc_opt.state_dict()}
         path = self.out / "last.pt"
-        torch.save(ckpt, path.with_suffix(".tmp"))
-        path.with_suffix(".tmp").replace(path)
+        with atomic_path(path) as tmp:
+            torch.save(ckpt, tmp)
         return path
 
     def restore(self, path: Path) -> None:

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..files import atomic_path
 from ..keypoints import PATCH, SUPPORT, CameraKeypoints, affine_frames, camera_keypoints
 from ..scores import read_bgr
 
@@ -121,19 +122,18 @@ def build_keypoint_set(
         picks.append(pick)
         sizes.append(rgb.shape[1::-1])
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp,
-        names=np.array([p.relative_to(folder).as_posix() for p in photos]),
-        sizes=np.array(sizes, np.int32),
-        counts=np.array(counts, np.int64),
-        keypoints=np.concatenate(kps),
-        descriptors=np.concatenate(descs),
-        patch_counts=np.array([len(p) for p in picks], np.int64),
-        patch_index=np.concatenate(picks).astype(np.int32),
-        patches=np.concatenate(patches),
-    )
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        np.savez(
+            tmp,
+            names=np.array([p.relative_to(folder).as_posix() for p in photos]),
+            sizes=np.array(sizes, np.int32),
+            counts=np.array(counts, np.int64),
+            keypoints=np.concatenate(kps),
+            descriptors=np.concatenate(descs),
+            patch_counts=np.array([len(p) for p in picks], np.int64),
+            patch_index=np.concatenate(picks).astype(np.int32),
+            patches=np.concatenate(patches),
+        )
     return path
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..files import atomic_path
 from ..render import FeatureMap, zbuffer
 from ..scores import load_photo
 from .keypoints import extract, sift_extractor
@@ -62,16 +63,15 @@ def load_singles(folder: Path, cache_dir: Path, max_features: int = 2048) -> lis
         items = [extract_photo(p, sift) for p in photos]
         cache.parent.mkdir(parents=True, exist_ok=True)
         counts = np.array([len(i.uv) for i in items])
-        tmp = cache.with_suffix(".tmp.npz")
-        np.savez(
-            tmp,
-            sizes=np.array([(i.width, i.height) for i in items]),
-            counts=counts,
-            uv=np.concatenate([i.uv for i in items]),
-            descriptors=np.concatenate([i.descriptors for i in items]),
-            rgb=np.concatenate([i.rgb for i in items]),
-        )
-        tmp.replace(cache)
+        with atomic_path(cache) as tmp:
+            np.savez(
+                tmp,
+                sizes=np.array([(i.width, i.height) for i in items]),
+                counts=counts,
+                uv=np.concatenate([i.uv for i in items]),
+                descriptors=np.concatenate([i.descriptors for i in items]),
+                rgb=np.concatenate([i.rgb for i in items]),
+            )
     with np.load(cache) as npz:  # each npz[key] reads the whole array again: read once
         data = {k: npz[k] for k in npz.files}
     ends = np.cumsum(data["counts"])
