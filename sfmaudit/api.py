@@ -11,14 +11,19 @@ scripts and Ray runs: one path from a MAP to summary.json.
 from __future__ import annotations
 
 import contextlib
+import os
 import shlex
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
+from .baseline import Baseline, models_fingerprint
+from .baseline import apply as apply_baseline
 from .executor import run_views
+from .files import atomic_write
+from .markdown import markdown_summary
 from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
 from .report import ReportFolder, summarise, write_report, write_thumbs
 from .results import CameraResult
@@ -105,6 +110,9 @@ class Request:
     utility: Utility | None = None  # compare only: None skips localisation
     require_recall: float | None = None
     command: str | None = None  # what summary.json records as the command
+    baseline: Path | None = None  # the previous release's summary.json: scan its cameras
+    markdown: Path | None = None  # also write a markdown summary there
+    artifact: str | None = None  # the CI artifact the report folder is uploaded as
 
 
 @dataclass
@@ -207,17 +215,34 @@ def audit(request: Request, reporter: Reporter | None = None) -> Audit:
 
     say = reporter or Silent()
     options = request.options
+    previous = Baseline.load(request.baseline) if request.baseline is not None else None
+    if previous is None and any(t.delta for t in request.gate.thresholds):
+        raise OptionError("--fail-on", "delta_ thresholds need --baseline PREVIOUS/summary.json")
     # Connected before the map loads: a wrong address fails in seconds, not after the gallery.
     cluster = RayScan.connect(request.ray, options) if request.ray else None
     with contextlib.ExitStack() as stack:
         sfm = _load(stack, request, say)
         source = sfm.source
+        new = gone = []
+        if previous is not None:
+            names = {im.name for im in sfm.images.values() if im.cam_from_world is not None}
+            only, new, gone = previous.cameras_to_scan(names)
+            options = replace(options, cameras=only)
+            say.note(
+                f"baseline {request.baseline}: {len(only) - len(new)} cameras again, "
+                f"{len(new)} new, {len(gone)} gone"
+            )
         out = request.out or Path(stack.enter_context(tempfile.TemporaryDirectory())) / "r"
         folder = stack.enter_context(ReportFolder(out, _protected(source)))
         try:
             plan = build_plan(sfm, list(request.specs), options, request.gate)
         except ValueError as e:
             raise OptionError("--attrs", str(e)) from None
+        if previous is not None:
+            models = {
+                v.label: models_fingerprint({"models": v.attack.models()}) for v in plan.variants
+            }
+            previous.check(plan.settings, models)
         for v in plan.variants:
             if v.attack.fallback:
                 say.fallback(v)
@@ -234,9 +259,26 @@ def audit(request: Request, reporter: Reporter | None = None) -> Audit:
             utilities=utilities,
             require_recall=request.require_recall,
         )
+        summary["settings"] = plan.settings
+        if previous is not None:
+            apply_baseline(summary, previous, plan.gate.thresholds, new, gone)
         write_report(folder, summary, plan.gate.thresholds)
         folder.commit()
+        _markdown(summary, request)
     return Audit(summary, plan, results)
+
+
+def _markdown(summary: dict, request: Request) -> None:
+    """The markdown summary into `request.markdown` and, in GitHub Actions, the step summary."""
+    text = None
+    if request.markdown is not None:
+        text = markdown_summary(summary, request.artifact)
+        atomic_write(request.markdown, text)
+    step = os.environ.get("GITHUB_STEP_SUMMARY")
+    if step:
+        text = text or markdown_summary(summary, request.artifact)
+        with open(step, "a", encoding="utf-8") as out:  # other steps write there too
+            out.write(text + "\n")
 
 
 def _load(stack: contextlib.ExitStack, request: Request, say: Reporter) -> SfmMap:
@@ -323,3 +365,102 @@ def _command(request: Request) -> str:
             args += [a for t in spec.tokens for a in ("--strip", t)]
             args += ["--keep", f"{spec.keep:g}"] if spec.keep < 1 else []
     return shlex.join(args)
+
+
+# ---------------------------------------------------------------- compare --search
+
+
+def search(
+    map: str | Path | SfmMap,
+    out: str | Path | None = None,
+    *,
+    strips: Sequence[str] = (),
+    keeps: Sequence[float] = (),
+    budget: str | int = "12",
+    queries: int | None = None,
+    scale: float | None = None,
+    require_recall: float | None = None,
+    fail_on: Sequence[str] = (),
+    database: str | Path | None = None,
+    images: str | Path | None = None,
+    reporter: Reporter | None = None,
+    **options,
+) -> dict:
+    """`sfmaudit compare --search`: `compare` of the given variants (none needed) and of the
+    releases a beam search over the strips finds (search.py), within `budget` ('8' variants,
+    '10m'); summary.json's `search` block says what it cost."""
+    from .search import Budget
+
+    opts = _options(options, 1)
+    specs = variant_specs(strips, keeps, opts.seed) if strips or keeps else []
+    request = Request(
+        map,
+        (None, *specs),
+        opts,
+        Gate.parse(tuple(fail_on)),
+        compare=True,
+        out=_path(out),
+        database=_path(database),
+        images=_path(images),
+        utility=Utility(queries, scale),
+        require_recall=require_recall,
+    )
+    return search_audit(request, Budget.parse(budget), reporter).summary
+
+
+def search_audit(request: Request, budget, reporter: Reporter | None = None) -> Audit:
+    """`audit` of a compare that also searches the strips for the front of leak against recall.
+
+    Runs in this process (`jobs` and `ray` are not used): the search keeps one memo of
+    reconstructions per view across its rounds, which workers could not share.
+    """
+    from dataclasses import replace
+
+    from .cascade import SessionCache
+    from .search import Searcher
+
+    if request.utility is None:
+        raise OptionError("--search", "the search needs the utility measure (drop --no-utility)")
+    if request.options.time_budget is not None:
+        raise OptionError("--time-budget", "with --search, bound the search by --search-budget")
+    say = reporter or Silent()
+    options = request.options
+    if request.baseline is not None or any(t.delta for t in request.gate.thresholds):
+        raise OptionError("--baseline", "a --search compare takes no --baseline")
+    with contextlib.ExitStack() as stack:
+        sfm = _load(stack, request, say)
+        out = request.out or Path(stack.enter_context(tempfile.TemporaryDirectory())) / "r"
+        folder = stack.enter_context(ReportFolder(out, _protected(sfm.source)))
+        cache = SessionCache(options.threads)
+        try:
+            plan = build_plan(sfm, list(request.specs), options, request.gate, cache)
+        except ValueError as e:
+            raise OptionError("--attrs", str(e)) from None
+        for v in plan.variants:
+            if v.attack.fallback:
+                say.fallback(v)
+        for text in plan.notes:
+            say.note(text)
+
+        def localise(variants: tuple[Variant, ...]) -> list[dict]:
+            return _utilities(say, replace(plan, variants=variants), request) or []
+
+        searcher = Searcher(plan, options, cache, folder, localise, say)
+        found = searcher.run(budget, request.require_recall)
+        summary = summarise(
+            found.plan,
+            request.command or _command(request) + " --search",
+            found.results,
+            found.thumbs,
+            compare=True,
+            utilities=found.utilities,
+            require_recall=request.require_recall,
+        )
+        summary["search"] = found.describe()
+        for record, scored in zip(summary["variants"], found.scored, strict=True):
+            record["search"] = {"origin": scored.origin, "round": scored.round}
+        summary["settings"] = plan.settings
+        write_report(folder, summary, plan.gate.thresholds)
+        folder.commit()
+        _markdown(summary, request)
+    return Audit(summary, found.plan, found.results)

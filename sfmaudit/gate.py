@@ -42,7 +42,7 @@ def _grammar(metrics: tuple[str, ...]) -> re.Pattern:
     prefix = "|".join(GATED)
     metric = "|".join(re.escape(m) for m in metrics)
     return re.compile(
-        rf"^\s*(?:({prefix})_)?({metric})\s*(>=|<=|>|<)\s*({_NUMBER})\s*$",
+        rf"^\s*(delta_)?(?:({prefix})_)?({metric})\s*(>=|<=|>|<)\s*({_NUMBER})\s*$",
         re.IGNORECASE,  # `SSIM>0.5` is how people write it
     )
 
@@ -55,27 +55,36 @@ class Threshold:
     metric: str
     op: str
     value: float
+    delta: bool = False  # on the change since a baseline (`delta_leak>0.02`)
 
     @classmethod
     def parse(cls, text: str) -> Threshold:
-        """Parse `[mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER`; bare means mean."""
+        """Parse `[delta_][mean_|median_|worst_|upper_]METRIC(>|>=|<|<=)NUMBER`; bare means
+        mean; `delta_` reads the change since the `--baseline` summary."""
         match = _grammar(names()).match(text)
         if not match:
             raise ValueError(
                 f"bad threshold {text!r}: want e.g. leak>0.15, upper_leak>0.15, reid>0.5, "
                 "ssim>0.5, worst_mae<0.1"
             )
-        agg, metric, op, value = match.groups()
+        delta, agg, metric, op, value = match.groups()
         agg, metric = (agg or "mean").lower(), metric.lower()
         number = float(value)
         if not math.isfinite(number):
             raise ValueError(f"bad threshold {text!r}: the value must be finite")
-        return cls(agg, metric, op, number)
+        return cls(agg, metric, op, number, delta is not None)
 
     @property
     def text(self) -> str:
         """Canonical spelling, aggregate always named."""
-        return f"{self.aggregate}_{self.metric}{self.op}{self.value:g}"
+        change = "delta_" if self.delta else ""
+        return f"{change}{self.aggregate}_{self.metric}{self.op}{self.value:g}"
+
+    def value_in(self, agg: Aggregate, delta: dict | None = None) -> float | None:
+        """The value it reads: an aggregate, or with `delta_` the change since the baseline."""
+        if self.delta:
+            return None if delta is None else delta.get(self.aggregate, {}).get(self.metric)
+        return agg.value(self.aggregate, self.metric)
 
     def holds(self, value: float | None) -> bool:
         """Whether `value` crosses the threshold (an absent value never does)."""
@@ -186,14 +195,16 @@ class Verdict:
         return {"pass": 0, "leak": 1}.get(self.status, 2)
 
 
-def judge(agg: Aggregate, thresholds: tuple[Threshold, ...]) -> Verdict:
-    """The verdict of the gate on these aggregates."""
+def judge(
+    agg: Aggregate, thresholds: tuple[Threshold, ...], delta: dict | None = None
+) -> Verdict:
+    """The verdict of the gate on these aggregates (and the change since a baseline)."""
     if agg.scored == 0:
         return Verdict("unscored")
     hits = tuple(
-        f"{t.text} ({agg.value(t.aggregate, t.metric):.4g})"
+        f"{t.text} ({t.value_in(agg, delta):.4g})"
         for t in thresholds
-        if t.holds(agg.value(t.aggregate, t.metric))
+        if t.holds(t.value_in(agg, delta))
     )
     return Verdict("leak" if hits else "pass", hits)
 
@@ -206,6 +217,8 @@ def camera_failures(
         return []
     out = []
     for t in thresholds:
+        if t.delta:  # a change is gated over the map, not camera by camera
+            continue
         value = metrics.get(t.metric)
         if t.holds(value):
             out.append(f"{t.metric}{t.op}{t.value:g} ({value:.4g}; gate {t.text})")

@@ -7,7 +7,7 @@ every later stage (camera scans, summaries, report) reads only the plan.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -50,6 +50,7 @@ class ScanOptions:
     frame: str = "full"  # "full": the whole image; "centre": the paper's central square
     reid: bool = True  # rank each reconstruction's photo among the map's photos
     time_budget: float | None = None  # seconds: scan cameras in spread order until it is spent
+    cameras: frozenset[str] | None = None  # only these registered cameras (a baseline's + new)
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,7 @@ class ScanPlan:
     population: int  # registered cameras that could be scored: what the views sample
     gallery: Gallery | None = None  # the map's photos embedded, for re-identification
     time_budget: float | None = None  # seconds for the camera scans
+    settings: dict = field(default_factory=dict)  # what decides the numbers (summary.json)
 
 
 def _attack(target: SfmMap, attrs, options: ScanOptions, cache: SessionCache) -> CascadeAttack:
@@ -166,6 +168,15 @@ def variant(
     return Variant(label, spec, target, attack, attacks)
 
 
+def settings(sfm: SfmMap, options: ScanOptions) -> dict:
+    """The options that decide a scan's numbers, and the map's registered images: what a
+    later release's `--baseline` scan must share and compare cameras by."""
+    names = sorted(im.name for im in sfm.images.values() if im.cam_from_world is not None)
+    keys = ("size", "seed", "frame", "visibility", "visib_threshold", "refine", "subsets")
+    keys += ("release", "reid", "virtual", "attrs")
+    return {k: getattr(options, k) for k in keys} | {"map_images": names}
+
+
 def _population(sfm: SfmMap) -> int:
     """Registered, posed, attackable images with a photo: the cameras a scan can score."""
     return sum(
@@ -198,6 +209,7 @@ def build_plan(
         options.size,
         options.frame,
         spread=options.time_budget is not None,
+        only=options.cameras,
     )
     population = _population(sfm)
     gallery = None
@@ -215,4 +227,5 @@ def build_plan(
         population,
         gallery,
         options.time_budget,
+        settings(sfm, options),
     )

@@ -16,6 +16,8 @@ import shlex
 import shutil
 import tempfile
 import xml.etree.ElementTree as ET
+from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -26,7 +28,7 @@ from . import __version__, data_dir
 from .errors import InputError
 from .gate import Aggregate, Threshold, aggregate, finite, judge
 from .leak import CI_LEVEL, better_reid, raise_to
-from .metrics import IMAGE, LEAK, of_kind
+from .metrics import IMAGE, LEAK, METRICS, of_kind
 from .plan import ScanPlan, Variant
 from .results import CameraResult
 from .sfmmap import map_facts
@@ -191,8 +193,8 @@ def variant_record(
         "gate_results": [
             {
                 "threshold": t.text,
-                "value": finite(agg.value(t.aggregate, t.metric)),
-                "crossed": t.holds(agg.value(t.aggregate, t.metric)),
+                "value": finite(t.value_in(agg)),
+                "crossed": t.holds(t.value_in(agg)),
             }
             for t in thresholds
         ],
@@ -253,6 +255,8 @@ def _mean(record: dict, metric: str) -> float | None:
 
 
 RECALL_AT = 1  # which utility threshold the trade-off reads: the middle one, hloc's (0.5 m, 5°)
+USEFUL_SHARE = 0.9  # by default, advice keeps at least 90 % of the baseline's recall
+_SLACK = 1e-9  # 0.9 x 100 % must admit a recall of exactly 90 %
 
 
 def kept_recall(record: dict) -> float | None:
@@ -261,10 +265,92 @@ def kept_recall(record: dict) -> float | None:
     return None if not util else util["recall"][RECALL_AT]["recall"]
 
 
-def rank_variants(records: list[dict], require_recall: float | None = None) -> None:
-    """Add deltas to the baseline (records[0]) and rank the others by mean leak removed.
+def release_bytes(record: dict) -> int | None:
+    """Bytes the variant would ship (model files and database), None when unknown."""
+    release = (record.get("utility") or {}).get("release")
+    return None if not release else release["model_bytes"] + release["database_bytes"]
 
-    With `require_recall`, a variant that localises fewer queries than that is not ranked.
+
+def recall_rule(base: dict, require_recall: float | None) -> dict:
+    """What a variant must localise to be advised: `require_recall`, else 90 % of the baseline's."""
+    recall = kept_recall(base)
+    if recall is None:
+        return {"measured": False, "required": None, "baseline": None, "share": None}
+    share = USEFUL_SHARE if require_recall is None else None
+    return {
+        "measured": True,
+        "required": USEFUL_SHARE * recall if share else require_recall,
+        "baseline": recall,
+        "share": share,  # None: --require-recall gave the requirement
+        "threshold": base["utility"]["recall"][RECALL_AT]["label"],
+    }
+
+
+def rule_text(rule: dict) -> str:
+    """e.g. 'recall >= 90% (90% of the baseline's 100%) at 2.5% of extent, 5°'."""
+    if not rule["measured"]:
+        return "recall not measured (--no-utility): ranked by leak alone"
+    why = (
+        f"{rule['share']:.0%} of the baseline's {rule['baseline']:.0%}"
+        if rule["share"]
+        else "--require-recall"
+    )
+    return f"recall >= {rule['required']:.0%} ({why}) at {rule['threshold']}"
+
+
+def failure_reason(util: dict | None) -> str | None:
+    """Why the variant's queries failed to localise, as the utility check says (None: unsaid).
+
+    The variant's own `reason` first; else per-query reasons (a `failures` block or each
+    query's `reason`), counted.
+    """
+    if not util:
+        return None
+    if util.get("reason"):
+        return util["reason"]
+    counted: Counter[str] = Counter()
+    _count_reasons(util.get("failures"), counted)
+    for query in util.get("per_query") or []:
+        _count_reasons(query.get("reason") or query.get("failure"), counted)
+    tried = util.get("queries_tried")
+    shown = [f"{why} ({n} of {tried})" if tried else why for why, n in counted.most_common(2)]
+    return "; ".join(shown) or None
+
+
+def _count_reasons(value: object, counted: Counter[str]) -> None:
+    """Add the reasons in `value` (a text, {reason: count}, or a list of either) to `counted`."""
+    if isinstance(value, str) and value:
+        counted[value] += 1
+    elif isinstance(value, dict):
+        if "reason" in value:
+            _count_reasons(value["reason"], counted)
+            return
+        for why, n in value.items():
+            counted[str(why)] += n if isinstance(n, int) else len(n) if isinstance(n, list) else 1
+    elif isinstance(value, list):
+        for item in value:
+            _count_reasons(item, counted)
+
+
+def exclusion(record: dict, rule: dict) -> str | None:
+    """Why the variant cannot be advised (it fails the recall rule), or None."""
+    if not rule["measured"]:
+        return None
+    recall = kept_recall(record)
+    if recall is not None and recall >= rule["required"] - _SLACK:
+        return None
+    text = "recall not measured" if recall is None else f"recall {recall:.0%}"
+    text += f" < {rule['required']:.0%}"
+    why = failure_reason(record.get("utility"))
+    return f"{text}: {why}" if why else text
+
+
+def rank_variants(records: list[dict], require_recall: float | None = None) -> dict:
+    """Add deltas to the baseline (records[0]) and rank the others; returns the recall rule.
+
+    The variants that keep the recall the rule asks for come first, by mean leak removed; those
+    that fail it follow (ranked the same way, `excluded` says why). Without a utility measure
+    every variant is ranked by leak alone.
     """
     base = records[0]
     for rec in records:
@@ -276,34 +362,203 @@ def rank_variants(records: list[dict], require_recall: float | None = None) -> N
         rec["leakage_removed"] = None if removed is None else -removed
         rec["rank"] = None
         rec["excluded"] = None
+    rule = recall_rule(base, require_recall)
     for rec in records[1:]:
-        recall = kept_recall(rec)
-        rec["excluded"] = (
-            f"recall {recall:.0%} < {require_recall:.0%}"
-            if require_recall is not None and (recall is None or recall < require_recall)
-            else None
-        )
-    ranked = sorted(
-        (r for r in records[1:] if r["leakage_removed"] is not None and not r["excluded"]),
-        key=lambda r: -r["leakage_removed"],
-    )
-    for i, rec in enumerate(ranked, 1):
+        rec["excluded"] = exclusion(rec, rule)
+    scored = [r for r in records[1:] if r["leakage_removed"] is not None]
+    for i, rec in enumerate(sorted(scored, key=_rank_key), 1):
         rec["rank"] = i
+    return rule
+
+
+def _rank_key(record: dict) -> tuple:
+    """Useful first, then most leak removed; ties go to more recall, then fewer bytes."""
+    size = release_bytes(record)
+    recall = kept_recall(record)
+    return (
+        record["excluded"] is not None,
+        -record["leakage_removed"],
+        -(recall or 0.0),
+        0 if size is None else size,
+    )
+
+
+def _objectives(record: dict) -> tuple[float, float, float]:
+    """What a release minimises: mean leak, lost recall, bytes (unknown ones tie)."""
+    size = release_bytes(record)
+    return (_mean(record, "leak"), -(kept_recall(record) or 0.0), 0.0 if size is None else size)
+
+
+def pareto_front(records: list[dict]) -> list[dict]:
+    """The scored variants no other beats at once on leak, recall and bytes, in their order."""
+    points = [(r, _objectives(r)) for r in records if _mean(r, "leak") is not None]
+    return [r for r, p in points if not any(_dominates(q, p) for _, q in points)]
+
+
+def _dominates(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Whether `a` is no worse than `b` everywhere and better somewhere (all minimised)."""
+    return all(x <= y for x, y in zip(a, b, strict=True)) and a != b
+
+
+def attack_strength(record: dict) -> dict:
+    """What scored the variant: its attacks, which won at each camera, its mean leak by setting.
+
+    The settings' leaks come from the cameras' candidates (the variant's own attacks, before
+    what it holds raises them): the release setting reads a camera's own keypoints, the
+    paper's only the points, so a variant scored by the paper's alone leans on a weaker attack
+    where the release setting leaks more.
+    """
+    release = set(record.get("release_attacks") or ())
+    by_setting: dict[str, list[float]] = {}
+    used: Counter[str] = Counter()
+    won: Counter[str] = Counter()
+    for cam in record["cameras"]:
+        ref = (cam.get("reference") or {}).get("ssim")
+        if not cam["scored"] or ref is None:
+            continue
+        used[cam["attack_used"]] += 1
+        won[((cam.get("leak") or {}).get("attack") or {}).get("ssim") or "–"] += 1
+        best: dict[str, float] = {}
+        for c in cam["candidates"]:
+            if c["kind"] == "attack" and c.get("ssim") is not None:
+                setting = "release" if c["name"] in release else "paper"
+                best[setting] = max(best.get(setting, 0.0), _ssim_leak(c["ssim"], ref))
+        for setting, value in best.items():
+            by_setting.setdefault(setting, []).append(value)
+    return {
+        "attack": record["attack"],
+        "variant": record["variant"],
+        "subset_attacks": list(record.get("subset_attacks") or ()),
+        "release_attacks": sorted(release),
+        "attack_used": dict(used.most_common()),
+        "leak_from": dict(won.most_common()),
+        "settings": {
+            s: {"mean_leak": float(np.mean(v)), "cameras": len(v)}
+            for s, v in sorted(by_setting.items())
+        },
+    }
+
+
+def _ssim_leak(ssim: float, reference: float) -> float:
+    """The leak of one guess: the share of the SSIM gap to the photo it closes (never < 0)."""
+    perfect = METRICS["ssim"].perfect
+    gap = perfect - reference
+    return max(0.0, (ssim - reference) / gap) if gap > 1e-12 else 0.0
+
+
+WEAKER_BY = 0.02  # a release setting this much above the paper's makes paper-only advice weak
+
+
+def weaker_attack(record: dict, base: dict) -> str | None:
+    """Why the advice on `record` may lean on a weaker attack than this map allows, or None."""
+    if record["attack"] == "interpolation":
+        return "no trained model: only the interpolation floor scored it (a floor, not a bound)"
+    mine = record["strength"]["settings"]
+    theirs = base["strength"]["settings"]
+    if "release" in mine or "release" not in theirs or "paper" not in theirs:
+        return None
+    paper, release = theirs["paper"]["mean_leak"], theirs["release"]["mean_leak"]
+    if release - paper <= WEAKER_BY:
+        return None
+    return (
+        f"only the paper setting could attack it; on the unstripped map the paper-setting "
+        f"attack leaks {paper:.3f} against the release setting's {release:.3f}: a better "
+        "attack without the keypoints could close part of that gap"
+    )
+
+
+def recommendation(records: list[dict], rule: dict) -> dict | None:
+    """The advice: the front's useful variant with the least leak, its cost, what it rests on."""
+    useful = [r for r in records[1:] if r["front"] and not r["excluded"] and r["rank"]]
+    if not useful:
+        return None
+    best, base = min(useful, key=lambda r: r["rank"]), records[0]
+    return {
+        "label": best["label"],
+        "leak": _mean(best, "leak"),
+        "baseline_leak": _mean(base, "leak"),
+        "recall": kept_recall(best),
+        "baseline_recall": kept_recall(base),
+        "recall_threshold": rule.get("threshold"),
+        "bytes": release_bytes(best),
+        "baseline_bytes": release_bytes(base),
+        "settings": best["strength"]["settings"],
+        "baseline_settings": base["strength"]["settings"],
+        "leak_from": best["strength"]["leak_from"],
+        "weaker_attack": weaker_attack(best, base),
+    }
+
+
+def cost_text(advice: dict) -> str:
+    """What the advised release costs, e.g. 'recall 100% (baseline 100%), mean leak 0.170
+    (baseline 0.565), 3.84 MB (baseline 4.13 MB)'."""
+    parts = []
+    if advice["recall"] is None:
+        parts.append("recall not measured (--no-utility)")
+    else:
+        parts.append(f"recall {advice['recall']:.0%} (baseline {advice['baseline_recall']:.0%})")
+    parts.append(f"mean leak {advice['leak']:.3f} (baseline {advice['baseline_leak']:.3f})")
+    if advice["bytes"] is not None and advice["baseline_bytes"] is not None:
+        parts.append(
+            f"{advice['bytes'] / 1e6:.2f} MB (baseline {advice['baseline_bytes'] / 1e6:.2f} MB)"
+        )
+    return ", ".join(parts)
+
+
+def strength_text(advice: dict) -> str:
+    """What the advice rests on, e.g. 'leak from cascade zD (3); mean leak by setting: paper
+    0.170 (unstripped: paper 0.301, release 0.565)'."""
+    won = ", ".join(f"{name} ({n})" for name, n in advice["leak_from"].items()) or "none"
+    text = (
+        f"leak from {won}; mean leak by setting: {_by_setting(advice['settings'])} "
+        f"(unstripped: {_by_setting(advice['baseline_settings'])})"
+    )
+    return f"{text}; {advice['weaker_attack']}" if advice["weaker_attack"] else text
+
+
+def _by_setting(settings: dict) -> str:
+    """'paper 0.301, release 0.565' of a strength block's settings."""
+    return ", ".join(f"{s} {v['mean_leak']:.3f}" for s, v in settings.items()) or "none"
+
+
+def search_cost_text(search: dict) -> str:
+    """What the search scanned and skipped of the space, and what it reused."""
+    made = search["reconstructions"]
+    text = (
+        f"search: {search['scanned']} variants scanned beside the baseline and "
+        f"{search['given']} given ({search['contents']} point sets in all) of {search['space']} "
+        f"releases in the space, in {search['rounds']} rounds; {len(search['skipped'])} localised "
+        f"below the recall rule and not scanned"
+    )
+    if search["unexplored"]:
+        text += f"; {search['unexplored']} left by the budget"
+    return (
+        f"{text}; {made['computed']} reconstructions made, {made['reused']} reused; "
+        f"{search['seconds']:.0f} s"
+    )
 
 
 def compare_summary(
     head: dict, gate: dict, records: list[dict], require_recall: float | None = None
 ) -> dict:
-    """summary.json of `compare`: variants side by side, baseline first."""
-    rank_variants(records, require_recall)
+    """summary.json of `compare`: variants side by side, baseline first, and the advice."""
+    rule = rank_variants(records, require_recall)
+    front = {id(r) for r in pareto_front(records)}
+    for rec in records:
+        rec["front"] = id(rec) in front
+        rec["strength"] = attack_strength(rec)
     ranking = sorted((r for r in records if r["rank"]), key=lambda r: r["rank"])
+    advice = recommendation(records, rule)
     return {
         "schema": SCHEMA_COMPARE,
         **head,
         "gate": gate,
         "baseline": records[0]["label"],
         "require_recall": require_recall,
+        "recall_rule": rule,
         "ranking": [r["label"] for r in ranking],
+        "recommended": None if advice is None else advice["label"],
+        "recommendation": advice,
         "variants": records,
         "versions": versions(),
     }
@@ -362,8 +617,7 @@ def summarise(
         rec["utility"] = util
     if compare:
         summary = compare_summary(head, plan.gate.to_dict(), records, require_recall)
-        best = next((v for v in plan.variants if summary["ranking"][:1] == [v.label]), None)
-        summary["next_step"] = strip_command(origin, best.spec) if best and best.spec else None
+        summary["next_step"] = next_step(origin, plan.variants, records, summary["recommendation"])
         return summary
     summary = scan_summary(head, plan.gate.to_dict(), records[0])
     summary["next_step"] = compare_command(
@@ -372,10 +626,21 @@ def summarise(
     return summary
 
 
+def next_step(
+    origin: str, variants: tuple[Variant, ...], records: list[dict], advice: dict | None
+) -> str | None:
+    """The `sfmaudit strip` line of the advised variant, with what it costs as a shell comment."""
+    if advice is None:
+        return None
+    spec = next(
+        v.spec for v, r in zip(variants, records, strict=True) if r["label"] == advice["label"]
+    )
+    return None if spec is None else f"{strip_command(origin, spec)}  # {cost_text(advice)}"
+
+
 def strip_command(origin: str, spec: StripSpec) -> str:
     """The `sfmaudit strip` line that writes the variant `spec` (OUT left to the user)."""
-    items = ["color"] * spec.color + ["sift"] * spec.sift
-    items += ["keypoints"] * (spec.keypoints and not spec.sift)
+    items = spec.tokens  # the steps another covers left out (no sift implies no shapes)
     args = ["sfmaudit", "strip", origin, "stripped-map"]
     args += ["--strip", ",".join(items)] if items else []
     args += ["--keep", f"{spec.keep:g}"] if spec.keep < 1 else []
@@ -399,7 +664,8 @@ def write_report(folder: ReportFolder, summary: dict, thresholds: tuple[Threshol
     records = summary.get("variants") or [summary]
     if "variants" in summary:
         template, plot = "compare.html.j2", compare_plot(records, thresholds)
-        plot = {**plot, "tradeoff": tradeoff_plot(records)}
+        advised = summary.get("recommended")
+        plot = {**plot, "tradeoff": tradeoff_plot(records, summary.get("recall_rule"), advised)}
     else:
         template, plot = "scan.html.j2", scan_plot(summary, thresholds)
     folder.write("summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
@@ -581,40 +847,203 @@ def _frame(width: int, height: int, left: int, right: int, top: int, bottom: int
     }
 
 
-def tradeoff_plot(records: list[dict], width: int = 520, height: int = 320) -> dict | None:
-    """Geometry of the leak-against-recall scatter, one point per variant (None: no utility)."""
+LABEL_FONT = 11  # px: the report's SVG text (base.html.j2's `svg text`)
+CHAR_WIDTH = 0.62  # of the font size, a generous mean glyph width: estimated boxes err wide
+_DOT = 5  # radius of a front point (others 3.5)
+_RINGS = (8, 16, 28, 44, 64, 90)  # label distances tried, nearest first
+_SAME_SPOT = 4.0  # px: dots closer than this share one label
+
+
+Box = tuple[float, float, float, float]  # x0, y0, x1, y1
+
+
+def text_box(x: float, y: float, text: str, font: float = LABEL_FONT) -> Box:
+    """The box a `text-anchor="start"` label at baseline (x, y) covers, estimated as the plot
+    lays them out: CHAR_WIDTH of the font size per character, an em above the baseline and a
+    quarter below."""
+    return (x, y - font, x + len(text) * CHAR_WIDTH * font, y + 0.25 * font)
+
+
+def _overlap(a: Box, b: Box) -> bool:
+    """Whether two boxes intersect."""
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _inside(a: Box, frame: Box) -> bool:
+    """Whether box `a` lies within `frame`."""
+    return a[0] >= frame[0] and a[1] >= frame[1] and a[2] <= frame[2] and a[3] <= frame[3]
+
+
+def _spots(x: float, y: float, w: float, h: float) -> Iterator[tuple[Box, int]]:
+    """Boxes of a w x h label around (x, y), nearest ring first: right, left, above, below,
+    then the four corners; with the ring's index."""
+    for ring, r in enumerate(_RINGS):
+        d = r * 0.7
+        yield (x + r, y - h / 2, x + r + w, y + h / 2), ring
+        yield (x - r - w, y - h / 2, x - r, y + h / 2), ring
+        yield (x - w / 2, y - r - h, x + w / 2, y - r), ring
+        yield (x - w / 2, y + r, x + w / 2, y + r + h), ring
+        yield (x + d, y - d - h, x + d + w, y - d), ring
+        yield (x - d - w, y - d - h, x - d, y - d), ring
+        yield (x + d, y + d, x + d + w, y + d + h), ring
+        yield (x - d - w, y + d, x - d, y + d + h), ring
+
+
+def place_labels(
+    anchors: list[tuple[float, float, str]],
+    obstacles: list[Box],
+    frame: Box,
+    font: float = LABEL_FONT,
+) -> list[dict | None]:
+    """Greedy label placement: each label (in the order given, most important first) takes the
+    nearest spot around its point that stays in `frame` and overlaps neither a label placed
+    before it nor an obstacle (the dots); None when no spot is free (the label is dropped
+    rather than drawn over another). A label away from the first ring gets a leader line."""
+    placed: list[Box] = []
+    out: list[dict | None] = []
+    for x, y, text in anchors:
+        w, h = text_box(0, 0, text, font)[2], 1.25 * font
+        spot = next(
+            (
+                (box, ring)
+                for box, ring in _spots(x, y, w, h)
+                if _inside(box, frame) and not any(_overlap(box, b) for b in (*placed, *obstacles))
+            ),
+            None,
+        )
+        if spot is None:
+            out.append(None)
+            continue
+        box, ring = spot
+        placed.append(box)
+        near = (min(max(x, box[0]), box[2]), min(max(y, box[1]), box[3]))
+        out.append(
+            {
+                "x": round(box[0], 1),
+                "y": round(box[1] + font, 1),  # the baseline: an em below the box's top
+                "text": text,
+                "leader": None if ring == 0 else [x, y, round(near[0], 1), round(near[1], 1)],
+            }
+        )
+    return out
+
+
+def tradeoff_plot(
+    records: list[dict],
+    rule: dict | None = None,
+    advised: str | None = None,
+    width: int = 640,
+    height: int = 360,
+) -> dict | None:
+    """Geometry of the leak-against-recall scatter, one point per variant (None: no utility).
+
+    Points on the Pareto front are large and joined by the front's line (leak against recall);
+    every point of a plain compare is labelled, in a search only the front's, the baseline's
+    and the given variants'. Points at one spot share a label; no label overlaps another or
+    a point (`place_labels`).
+    """
     points = [(r, kept_recall(r), (r["aggregate"]["mean"] or {}).get("leak")) for r in records]
     points = [(r, x, y) for r, x, y in points if x is not None and y is not None]
     if not points:
         return None
     left, right, top, bottom = 52, 20, 14, 44
-    inner_w, inner_h = width - left - right, height - top - bottom
+    pad = 10  # points at 0 % and 100 % recall stay off the frame
+    inner_w, inner_h = width - left - right - 2 * pad, height - top - bottom - 2 * pad
     top_leak = max(0.05, max(y for _, _, y in points) * 1.15)
+
+    def at(recall: float, leak: float) -> tuple[float, float]:
+        return (
+            round(left + pad + inner_w * recall, 1),
+            round(top + pad + inner_h * (1 - leak / top_leak), 1),
+        )
+
     dots = []
     for k, (r, x, y) in enumerate(points):
+        px, py = at(x, y)
         dots.append(
             {
-                "x": round(left + inner_w * x, 1),
-                "y": round(top + inner_h * (1 - y / top_leak), 1),
+                "x": px,
+                "y": py,
+                "r": _DOT if r["front"] else 3.5,
                 "label": r["label"],
-                "colour": PALETTE[k % len(PALETTE)],
-                "title": f"{r['label']}: recall {x:.0%}, mean leak {y:.3f}",
-                # Labels of points on the right half go to their left, inside the plot.
-                "anchor": "end" if x > 0.5 else "start",
-                "dx": -8 if x > 0.5 else 8,
+                "colour": PALETTE[k % len(PALETTE)] if r["front"] or k == 0 else "#999",
+                "title": f"{r['label']}: recall {x:.0%}, mean leak {y:.3f}"
+                + ("" if r["front"] else " (off the front)"),
+                "named": _named(r, k),
+                "priority": 0 if r["label"] == advised else 1 if k == 0 else 2 if r["front"] else 3,
             }
         )
-    ticks_y = [
-        {"y": round(top + inner_h * (1 - v / top_leak), 1), "label": f"{v:.2f}"}
-        for v in np.linspace(0, top_leak, 5)
-    ]
-    ticks_x = [{"x": round(left + inner_w * v, 1), "label": f"{v:.0%}"} for v in (0, 0.5, 1)]
+    frame = (left, top, width - right, height - bottom)
+    rule = _rule_line(rule, at, frame)
+    obstacles = [(d["x"] - d["r"], d["y"] - d["r"], d["x"] + d["r"], d["y"] + d["r"]) for d in dots]
+    if rule:
+        obstacles.append(text_box(rule["tx"], rule["ty"], rule["text"]))
+    groups = _same_spot([d for d in dots if d["named"]])
+    groups.sort(key=lambda g: min(d["priority"] for d in g))
+    anchors = [(g[0]["x"], g[0]["y"], " · ".join(d["label"] for d in g)) for g in groups]
+    labels = place_labels(anchors, obstacles, frame)
+    front = sorted((d for d in dots if d["r"] == _DOT), key=lambda d: d["x"])
+    # Points no other beats on leak and recall alone, joined: the front as the chart shows it.
+    front = [d for d in front if not any(_beats(o, d) for o in front)]
+    ticks_y = [{"y": at(0, v)[1], "label": f"{v:.2f}"} for v in np.linspace(0, top_leak, 5)]
+    ticks_x = [{"x": at(v, 0)[0], "label": f"{v:.0%}"} for v in (0, 0.5, 1)]
     return {
         **_frame(width, height, left, right, top, bottom),
         "dots": dots,
+        "labels": [lab for lab in labels if lab is not None],
+        "unlabelled": [a[2] for a, lab in zip(anchors, labels, strict=True) if lab is None],
+        "front_line": " ".join(f"{d['x']},{d['y']}" for d in front),
+        "rule": rule,
+        "font": LABEL_FONT,
         "ticks_y": ticks_y,
         "ticks_x": ticks_x,
         "threshold": records[0]["utility"]["recall"][RECALL_AT]["label"],
+    }
+
+
+def _named(record: dict, index: int) -> bool:
+    """Whether the chart labels a variant: all of a plain compare; of a search, the baseline,
+    the given variants and the front."""
+    origin = (record.get("search") or {}).get("origin")
+    return origin in (None, "baseline", "given") or record["front"] or index == 0
+
+
+def _same_spot(dots: list[dict]) -> list[list[dict]]:
+    """The dots grouped by spot (closer than _SAME_SPOT px), in their order."""
+    groups: list[list[dict]] = []
+    for d in dots:
+        near = next(
+            (g for g in groups if math.dist((g[0]["x"], g[0]["y"]), (d["x"], d["y"])) < _SAME_SPOT),
+            None,
+        )
+        if near is None:
+            groups.append([d])
+        else:
+            near.append(d)
+    return groups
+
+
+def _beats(a: dict, b: dict) -> bool:
+    """Whether dot `a` has at least `b`'s recall and at most its leak, at another spot (SVG y
+    grows downwards: less leak is a larger y)."""
+    return a["x"] >= b["x"] and a["y"] >= b["y"] and (a["x"], a["y"]) != (b["x"], b["y"])
+
+
+def _rule_line(rule: dict | None, at, frame: Box) -> dict | None:
+    """The recall rule as a dashed vertical line, labelled at its top (None: no rule)."""
+    if not rule or not rule.get("measured"):
+        return None
+    x = at(rule["required"], 0)[0]
+    text = f"advised: recall ≥ {rule['required']:.0%}"
+    w = text_box(0, 0, text)[2]
+    tx = x - w - 4 if x + 4 + w > frame[2] else x + 4
+    return {
+        "x": x,
+        "top": frame[1],
+        "bottom": frame[3],
+        "text": text,
+        "tx": round(tx, 1),
+        "ty": frame[1] + LABEL_FONT + 2,
     }
 
 

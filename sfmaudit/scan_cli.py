@@ -10,11 +10,13 @@ from pathlib import Path
 
 import click
 
-from .api import OptionError, Request, Utility, audit, variant_specs
+from .api import Audit, OptionError, Request, Utility, audit, search_audit, variant_specs
 from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
 from .gate import DEFAULT_FAIL_ON
 from .metrics import names
 from .plan import Gate, ScanOptions
+from .report import cost_text, rule_text
+from .search import DEFAULT_BUDGET, Budget
 from .strip import StripSpec, check_keep
 from .terminal import Ui, print_compare, print_scan
 from .viewpoints import DEFAULT_VIRTUAL
@@ -201,6 +203,30 @@ def _options(*, attrs: bool) -> Callable:
                 "the mean leak says how sure that is.",
             ),
             click.option(
+                "--baseline",
+                type=click.Path(path_type=Path, dir_okay=False),
+                default=None,
+                metavar="SUMMARY",
+                help="The last release's summary.json: scan its cameras (and the new ones) with "
+                "its settings, report the change per camera and overall, and gate on "
+                "delta_ thresholds (e.g. --fail-on delta_leak>0.02).",
+            ),
+            click.option(
+                "--markdown",
+                type=click.Path(path_type=Path, dir_okay=False),
+                default=None,
+                metavar="FILE",
+                help="Also write a short markdown summary (verdict, gate, top cameras) there; "
+                "in GitHub Actions it is appended to $GITHUB_STEP_SUMMARY as well.",
+            ),
+            click.option(
+                "--artifact",
+                default=None,
+                metavar="NAME",
+                help="The CI artifact the report folder is uploaded as (linked from the "
+                "markdown summary).",
+            ),
+            click.option(
                 "--virtual",
                 type=click.IntRange(0, 64),
                 default=DEFAULT_VIRTUAL,
@@ -276,9 +302,15 @@ def _scan_options(opts: dict) -> ScanOptions:
 
 
 def _execute(
-    ctx: click.Context, map_spec: str, opts: dict, specs: list[StripSpec | None], compare: bool
+    ctx: click.Context,
+    map_spec: str,
+    opts: dict,
+    specs: list[StripSpec | None],
+    compare: bool,
+    run: Callable[[Request, Ui], Audit] = audit,
 ) -> tuple[Ui, dict]:
-    """The CLI's request through the API, printing as it goes; returns the summary."""
+    """The CLI's request through the API (`run`: audit, or compare's search), printing as it
+    goes; returns the summary."""
     ui = Ui(opts["quiet"], opts["as_json"])
     request = Request(
         map_spec,
@@ -294,11 +326,31 @@ def _execute(
         utility=Utility(opts.get("queries"), opts.get("scale")) if opts.get("utility") else None,
         require_recall=opts.get("require_recall"),
         command=_command_line(ctx),
+        baseline=opts["baseline"],
+        markdown=opts["markdown"],
+        artifact=opts["artifact"],
     )
     try:
-        return ui, audit(request, ui).summary
+        return ui, run(request, ui).summary
     except OptionError as e:
         raise click.BadParameter(str(e), param_hint=f"'{e.option}'") from None
+
+
+def _say_change(ui: Ui, summary: dict) -> None:
+    """The change since the baseline in one line, and the cameras that moved most."""
+    change = summary.get("change")
+    if not change:
+        return
+    leak = change["overall"].get("leak")
+    moved = [c for c in change["cameras"] if c["delta"].get("leak") is not None][:3]
+    text = f"since the baseline: {change['cameras_compared']} cameras compared"
+    if leak is not None:
+        lo, hi = leak["ci"]
+        text += f", mean leak {leak['mean']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+    text += f", {len(change['new_cameras'])} new, {len(change['gone_cameras'])} gone"
+    if moved:
+        text += "; most: " + ", ".join(f"{c['camera']} {c['delta']['leak']:+.3f}" for c in moved)
+    ui.note(text)
 
 
 def _finish(
@@ -382,6 +434,7 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     spec = _strip_spec(opts["strip_items"], opts["keep"], opts["seed"])
     ui, summary = _execute(ctx, map_spec, opts, [spec], compare=False)
     print_scan(ui, summary)
+    _say_change(ui, summary)
     detail = "; ".join(summary["triggered"]) or (
         "no threshold crossed" if summary["verdict"] == "pass" else "nothing measured"
     )
@@ -402,14 +455,45 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
 # ---------------------------------------------------------------- compare
 
 
-def _variant_specs(items: tuple[str, ...], keeps: tuple[float, ...], seed: int) -> list[StripSpec]:
+def _variant_specs(
+    items: tuple[str, ...], keeps: tuple[float, ...], seed: int, search: bool = False
+) -> list[StripSpec]:
     """One what-if variant per --strip value and per --keep value, duplicates dropped."""
     if not items and not keeps:
-        raise click.UsageError("nothing to compare: give at least one --strip or --keep")
+        if search:
+            return []
+        raise click.UsageError(
+            "nothing to compare: give at least one --strip or --keep (or --search)"
+        )
     try:
         return variant_specs(items, keeps, seed)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="'--strip'/'--keep'") from None
+
+
+def _budget(ctx: click.Context, param: click.Parameter, value: str | None) -> Budget | None:
+    """--search-budget: a number of variants (8) or a duration (90s, 10m, 1h)."""
+    try:
+        return None if value is None else Budget.parse(value)
+    except ValueError as e:
+        raise click.BadParameter(str(e)) from None
+
+
+def _check_search(opts: dict) -> Budget | None:
+    """The search's budget when --search is on (None: off); usage errors for what it cannot do."""
+    if not opts["search"]:
+        if opts["search_budget"] is not None:
+            raise click.UsageError("--search-budget needs --search")
+        return None
+    for option, why in (
+        ("utility", "the search needs the utility measure (drop --no-utility)"),
+        ("ray", "the search runs in this process, keeping its memo (drop --ray)"),
+        ("time_budget", "bound the search by --search-budget, not --time-budget"),
+    ):
+        given = opts[option]
+        if (option == "utility" and not given) or (option != "utility" and given):
+            raise click.UsageError(f"--search: {why}")
+    return opts["search_budget"] or Budget.parse(DEFAULT_BUDGET)
 
 
 @click.command(cls=RecordingCommand)
@@ -458,7 +542,23 @@ def _variant_specs(items: tuple[str, ...], keeps: tuple[float, ...], seed: int) 
     type=click.FloatRange(0, 1),
     default=None,
     metavar="R",
-    help="Rank only variants that keep recall >= R at the middle threshold; name the best.",
+    help="Advise only variants that keep recall >= R at the middle threshold (the others are "
+    "ranked after them) [default: 90 % of the unstripped map's recall].",
+)
+@click.option(
+    "--search",
+    is_flag=True,
+    help="Also search the strips (colour, SIFT, keypoint shapes, unmatched keypoints, "
+    "subsamples of 50/20/10 %, and their compositions) for the front of leak against recall "
+    "and bytes, reusing every reconstruction; advise the front's least-leaking point that "
+    "keeps the recall (docs/search.md). Runs in this process.",
+)
+@click.option(
+    "--search-budget",
+    callback=_budget,
+    default=None,
+    metavar="N|DURATION",
+    help=f"Bound the search: variants it scans (8) or time (10m) [default: {DEFAULT_BUDGET}].",
 )
 @click.pass_context
 def compare(ctx: click.Context, map_spec: str, **opts) -> None:
@@ -475,22 +575,31 @@ def compare(ctx: click.Context, map_spec: str, **opts) -> None:
     Exit status: 0 done; 2 usage or input error, including a map with no photo to score
     against (the report is still written).
     """
-    specs = _variant_specs(opts["strip_items"], opts["keeps"], opts["seed"])
+    budget = _check_search(opts)
+    specs = _variant_specs(opts["strip_items"], opts["keeps"], opts["seed"], budget is not None)
     if opts["require_recall"] is not None and not opts["utility"]:
         raise click.UsageError("--require-recall needs the utility measure (drop --no-utility)")
-    ui, summary = _execute(ctx, map_spec, opts, [None, *specs], compare=True)
+    if budget is None:
+        ui, summary = _execute(ctx, map_spec, opts, [None, *specs], compare=True)
+    else:  # in this process (its memo stays here): --threads, not --jobs
+
+        def run(request: Request, ui: Ui) -> Audit:
+            return search_audit(request, budget, ui)
+
+        ui, summary = _execute(ctx, map_spec, {**opts, "jobs": 1}, [None, *specs], True, run)
     records = summary["variants"]
     print_compare(ui, summary)
     base = records[0]
     if base["verdict"] == "unscored":
         status, detail, code = "unscored", "nothing measured", EXIT_UNSCORED
     else:
-        best = summary["ranking"][0] if summary["ranking"] else None
         status, code = base["verdict"], 0
         detail = f"baseline {base['verdict']}"
-        if not best and summary.get("require_recall") is not None:
-            detail += f"; no variant keeps recall >= {summary['require_recall']:.0%}"
-        if best:
-            top = next(r for r in records if r["label"] == best)
-            detail += f"; most leak removed by {best} (mean leak {top['delta']['leak']:+.3f})"
+        advice = summary["recommendation"]
+        if advice:
+            detail += f"; advised: {advice['label']} ({cost_text(advice)})"
+        elif summary["recall_rule"]["measured"]:
+            detail += f"; no variant keeps {rule_text(summary['recall_rule'])}"
+        else:
+            detail += "; no variant removes leak"
     _finish(ctx, ui, summary, opts["as_json"], opts["out"], status, detail, code)

@@ -222,8 +222,12 @@ def plan_views(
     size: int,
     frame: str = "centre",
     spread: bool = False,
+    only: frozenset[str] | None = None,
 ) -> tuple[list[View], list[str]]:
     """Registered views (all, or `max_cameras` spread out) plus virtual ones where needed.
+
+    `only`: the names of the registered cameras to scan (a baseline's cameras and the new
+    ones), in place of the spread sample.
 
     With `spread`, registered views come in farthest-point order of their centres, so that a
     scan cut short (a time budget) has covered the map evenly at every point.
@@ -236,7 +240,10 @@ def plan_views(
     broken = [im for im in posed if getattr(im, "problem", None)]
     posed = [im for im in posed if not getattr(im, "problem", None)]
     notes = []
-    if max_cameras is not None and max_cameras < len(posed):
+    if only is not None:
+        posed = [im for im in posed if im.name in only]
+        broken = [im for im in broken if im.name in only]
+    elif max_cameras is not None and max_cameras < len(posed):
         centres = camera_centres([im.cam_from_world for im in posed])
         posed = [posed[i] for i in farthest_point_sample(centres, max_cameras, seed)]
         notes.append(f"{len(posed)} of {len(images)} cameras, spread over the map (seed {seed})")
