@@ -160,24 +160,43 @@ class InferredPatchAttack(PatchAttack):
 
 
 def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
-    """The points the view shows (z-buffer and sparse visibility at the report's size) as
-    keypoints: projected positions, the map's descriptors, inferred shapes."""
+    """The points the view shows as keypoints: their positions, the map's descriptors, shapes
+    inferred from the neighbourhood. At a registered camera, its own observations (exact
+    positions, every observed point); elsewhere, the points the z-buffer and the sparse
+    visibility test keep at the report's size, projected."""
     sfm = ctx.sfm
     if sfm.descriptors is None:
         return None
+    found = _observed(sfm, ctx.view.image_id)
+    if found is None:
+        found = _projected(ctx)
+    points, xy = found
+    if len(points) <= attack.head.entry.neighbours:
+        return None
+    descriptors = np.ascontiguousarray(sfm.descriptors[points])
+    return CameraKeypoints(xy, attack.head.frames(xy, descriptors), descriptors)
+
+
+def _observed(sfm, image_id: int | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(point indices, observed positions) of a registered image's observations, or None."""
+    image = sfm.images.get(image_id) if image_id is not None else None
+    if image is None or image.points2D_xy is None:
+        return None
+    elements = np.flatnonzero(np.asarray(sfm.track_image_ids) == image_id)
+    if not len(elements):
+        return None
+    points = np.asarray(sfm.element_point)[elements]
+    xy = np.asarray(image.points2D_xy, np.float64)[np.asarray(sfm.track_point2D_idxs)[elements]]
+    return points, xy
+
+
+def _projected(ctx) -> tuple[np.ndarray, np.ndarray]:
+    """(point indices, projections) of the points a view shows at the report's size."""
     fm = ctx.rendered(ctx.size)
     keep = visib_sparse(fm) & fm.valid
     points = np.unique(fm.point_index[keep])
-    if len(points) <= attack.head.entry.neighbours:
-        return None
-    index, uv, _ = project(sfm.xyz[points], ctx.view.camera, ctx.view.cam_from_world)
-    points = points[index]
-    if len(points) <= attack.head.entry.neighbours:
-        return None
-    xy = np.asarray(uv, np.float64)
-    descriptors = np.ascontiguousarray(sfm.descriptors[points])
-    frames = attack.head.frames(xy, descriptors)
-    return CameraKeypoints(xy, frames, descriptors)
+    index, uv, _ = project(ctx.sfm.xyz[points], ctx.view.camera, ctx.view.cam_from_world)
+    return points[index], np.asarray(uv, np.float64)
 
 
 def inferred_attacks(ctx) -> list:
