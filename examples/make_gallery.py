@@ -38,7 +38,8 @@ from sfmaudit.attack import CascadeAttack as Attack  # noqa: E402
 from sfmaudit.attack import make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
-from sfmaudit.patches import PatchAttack, PatchDecoder, load_decoder_entry  # noqa: E402
+from sfmaudit.geometry import InferredPatchAttack, open_geometry  # noqa: E402
+from sfmaudit.patches import PatchAttack, load_decoder_entry  # noqa: E402
 from sfmaudit.scan import Memo, image_thumb, load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
@@ -111,19 +112,22 @@ def attack_text(attack: Attack, models_dir: Path) -> str:
     return text
 
 
-PANELS = ("paper z+D", "paper z+D+C", "release z+D", "release z+D+C")
+PANELS = ("paper z+D", "paper z+D+C", "paper z+D+G", "release z+D", "release z+D+C")
 
 
 def gallery_body(rows: list[dict], attack: Attack, models_dir: Path, args, release: bool) -> str:
     """The markdown between the markers: how it was made, then one table row per camera."""
     setting = (
-        " Release setting: each camera's own keypoints (affine shape and descriptor, as the "
-        "map's `database.db` ships them) decoded by `decoder.onnx` and pasted over the "
-        "cascade's image (`sfmaudit/patches.py`)."
+        " Paper z+D+G: the camera's observed points with the map's descriptors, their "
+        "orientation and scale inferred by `geometry.onnx` from the neighbourhood, decoded "
+        "and pasted over the z+D image (`sfmaudit/geometry.py`). Release setting: each "
+        "camera's own keypoints (affine shape and descriptor, as the map's `database.db` ships "
+        "them) decoded by `decoder.onnx` and pasted over the cascade's image "
+        "(`sfmaudit/patches.py`)."
         if release
         else " No descriptor decoder installed: the release setting is not shown."
     )
-    shown = [p for p in PANELS if release or p.startswith("paper")]
+    shown = [p for p in PANELS if release or p in ("paper z+D", "paper z+D+C")]
     lines = [
         f"The attack on the bundled synthetic map `examples/room` at {args.size}², "
         f"{len(rows)} cameras spread over the map (seed {args.seed}, not hand-picked), "
@@ -151,9 +155,12 @@ def _attacks(sfm, models_dir: Path, size: int, threads: int):
     )
     entry = load_decoder_entry(models_dir)
     patches: tuple[PatchAttack, ...] = ()
-    if entry is not None and sfm.keypoints is not None and full.cascade is not None:
-        decoder = PatchDecoder(entry, max(1, threads))
+    found = open_geometry(models_dir, max(1, threads))
+    if entry is not None and sfm.keypoints is not None and full.cascade is not None and found:
+        head, decoder = found
         patches = (
+            # The paper's setting: the points' descriptors, shapes inferred from context.
+            InferredPatchAttack(("z", "D"), decoder, depth_sift.name, head=head),
             PatchAttack(("z", "D"), decoder, depth_sift.name),
             PatchAttack(("z", "D", "C"), decoder, full.name),
         )
