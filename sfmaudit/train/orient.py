@@ -86,12 +86,24 @@ class OrientNet(nn.Module):
         invariant = torch.cat(
             [e_c[:, None].expand_as(e_n), e_n, radius.log()[..., None], rank[..., None]], -1
         )
-        coef = self.message(invariant).float().reshape(b, k, self.hidden, 2, self.harmonics)
         cos, sin = harmonics_of(offsets / radius[..., None], self.harmonics)  # (B, K, M)
-        a, c = coef[:, :, :, 0], coef[:, :, :, 1]  # (B, K, H, M): cos and sin coefficients
+        # Each neighbour's coefficients a (on cos) and c (on sin) are the last layer of the
+        # message MLP, linear in its hidden code: sum over neighbours before that layer, so it
+        # runs once per point, not once per neighbour (the same sums, 5x fewer multiply-adds).
+        code = self.message[:-1](invariant).float()  # (B, K, J)
+        last = self.message[-1]
+        w = last.weight.view(self.hidden, 2, self.harmonics, -1)  # (H, 2, M, J)
+        bias = last.bias.view(self.hidden, 2, self.harmonics)
+        g_cos = torch.einsum("bkj,bkm->bjm", code, cos)
+        g_sin = torch.einsum("bkj,bkm->bjm", code, sin)
+        s_cos, s_sin = cos.sum(1)[:, None], sin.sum(1)[:, None]  # (B, 1, M)
+        a_cos = torch.einsum("hmj,bjm->bhm", w[:, 0], g_cos) + bias[:, 0] * s_cos
+        a_sin = torch.einsum("hmj,bjm->bhm", w[:, 0], g_sin) + bias[:, 0] * s_sin
+        c_cos = torch.einsum("hmj,bjm->bhm", w[:, 1], g_cos) + bias[:, 1] * s_cos
+        c_sin = torch.einsum("hmj,bjm->bhm", w[:, 1], g_sin) + bias[:, 1] * s_sin
         # sum_j a cos(m(phi - t)) + c sin(m(phi - t)), expanded in cos(mt) and sin(mt).
-        on_cos = torch.einsum("bkhm,bkm->bhm", a, cos) + torch.einsum("bkhm,bkm->bhm", c, sin)
-        on_sin = torch.einsum("bkhm,bkm->bhm", a, sin) - torch.einsum("bkhm,bkm->bhm", c, cos)
+        on_cos = a_cos + c_sin
+        on_sin = a_sin - c_cos
         votes = torch.cat([on_cos, on_sin], -1) @ self.basis / k  # (B, H, BINS)
         votes = votes.transpose(1, 2)  # (B, BINS, H)
         per_bin = torch.cat([votes, e_c[:, None].expand(b, BINS, e_c.shape[-1])], -1)
