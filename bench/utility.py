@@ -1,16 +1,19 @@
 """Localisation utility of stripped map variants: held-out queries, recall, errors, timings.
 
 Every registered image with a photo is a query, held out of the map (sfmaudit/utility.py).
-Scenes: the bundled example (metric thresholds: its true poses give the scale) and the built
-training scenes in the cache (scene-relative thresholds). Variants: unstripped, no color, no
-sift, keep 50 %, keep 20 %. A second table times the matcher: brute force on float32 through
-BLAS (what sfmaudit uses) against OpenCV's brute force and FLANN, and faiss if installed.
+Scenes: the bundled example (metric thresholds: its true poses give the scale; its queries'
+features come from its database, as `compare` takes them) and the built training scenes in the
+cache (scene-relative thresholds; no database: SIFT extracted from the photos). Variants:
+unstripped, no color, no sift, keep 50 %, keep 20 %. A second table times the matcher: brute
+force on float32 through BLAS (what sfmaudit uses) against OpenCV's brute force and FLANN, and
+faiss if installed.
 
     flock /tmp/heavy.lock python bench/utility.py [--cache /root/sfm-cache] [--scenes A B]
-                                                  [--queries N] [--seed 0] [--out MD]
+                                                  [--queries N] [--seed 0] [--out MD] [--merge]
 
 Writes the table to --out (bench/results/utility.md) and, beside it, utility.json keyed by
-scene and StripSpec label, to join with other per-variant numbers (leakage).
+scene and StripSpec label, to join with other per-variant numbers (leakage). `--merge` keeps
+the scenes (and the matcher table) of the existing JSON that this run does not redo.
 """
 
 from __future__ import annotations
@@ -33,35 +36,31 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sfmaudit import utility as u  # noqa: E402
-from sfmaudit.sfmmap import SfmMap, choose_track_elements, load_map  # noqa: E402
+from sfmaudit.sfmmap import choose_track_elements, load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
 from sfmaudit.strip import StripSpec, strip  # noqa: E402
 from sfmaudit.train.scene import list_scenes, load_scene  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "room"
-VARIANTS = (
-    StripSpec(),
-    StripSpec(color=True),
-    StripSpec(sift=True),
-    StripSpec(keep=0.5),
-    StripSpec(keep=0.2),
-)
+VARIANTS = ({}, {"color": True}, {"sift": True}, {"keep": 0.5}, {"keep": 0.2})  # StripSpec args
 MATCH_SIZES = (1, 4, 16)  # point sets: the scene's own, then padded with distractors to 16x
 
 
-def room_scene(seed: int) -> tuple[SfmMap, u.DescriptorSource, u.SiftSettings, float]:
-    """The example map, its database descriptors and options, metres per map unit."""
+def room_scene(seed: int) -> tuple:
+    """The example map, its database descriptors, options and query features (its database's),
+    metres per map unit."""
     with open_source(EXAMPLE, progress=False) as source:
         sfm = load_map(source, seed=seed)
         settings = u.sift_settings_from_database(source.database)
         descriptors = u.database_descriptors(sfm)
     truth = json.loads((EXAMPLE / "poses_gt.json").read_text())["images"]
     scale = u.metric_scale(sfm, {e["name"]: np.asarray(e["cam_from_world"]) for e in truth})
-    return sfm, descriptors, settings, scale
+    return sfm, descriptors, settings, scale, u.QueryFeatureSource.of_map(sfm, settings)
 
 
-def cache_scene(path: Path, seed: int) -> tuple[SfmMap, u.DescriptorSource, u.SiftSettings, None]:
-    """A built training scene, one descriptor per point as load_map draws it, its build options."""
+def cache_scene(path: Path, seed: int) -> tuple:
+    """A built training scene, one descriptor per point as load_map draws it, its build options
+    (no database: its queries are extracted)."""
     scene = load_scene(path)
     chosen = choose_track_elements(scene.sfm.track_offsets, seed)
     sfm = replace(scene.sfm, descriptors=scene.track_descriptors[chosen])
@@ -74,19 +73,20 @@ def cache_scene(path: Path, seed: int) -> tuple[SfmMap, u.DescriptorSource, u.Si
         max_image_size=options["max_image_size"],
         max_num_orientations=1,  # what `train build` always sets
     )
-    return sfm, descriptors, settings, None
+    return sfm, descriptors, settings, None, None
 
 
 def run_scene(name: str, loaded: tuple, queries: int | None, seed: int) -> dict:
     """Every variant of one scene, as JSON-ready dicts keyed by variant label."""
-    sfm, descriptors, settings, scale = loaded
+    sfm, descriptors, settings, scale, features = loaded
     chosen = u.queries_from_map(sfm, queries, seed)
     out = {"scale": scale, "settings": asdict(settings), "variants": {}}
-    for spec in VARIANTS:
-        variant = strip(sfm, replace(spec, seed=seed))
+    for kwargs in VARIANTS:
+        spec = StripSpec(**kwargs, seed=seed)
+        variant = strip(sfm, spec)
         start = time.perf_counter()
         result = u.evaluate_utility(
-            variant, chosen, descriptors, scale=scale, seed=seed, sift=settings
+            variant, chosen, descriptors, scale=scale, seed=seed, sift=settings, features=features
         )
         doc = result.to_dict()
         doc["wall_s"] = round(time.perf_counter() - start, 2)
@@ -96,7 +96,7 @@ def run_scene(name: str, loaded: tuple, queries: int | None, seed: int) -> dict:
         print(
             f"{name:18s} {spec.label:12s} localised {doc['queries_localised']}/"
             f"{doc['queries_tried']} recall {[t['recall'] for t in doc['recall']]} "
-            f"{doc['seconds_per_query']} s/query",
+            f"{doc['seconds_per_query']} s/query, features {doc['features']}",
             flush=True,
         )
     if settings.first_octave < 0:
@@ -245,6 +245,13 @@ def _num(x: float | None, fmt: str) -> str:
     return "–" if x is None else format(x, fmt)
 
 
+def _features(v: dict) -> str:
+    """Where the variant's queries' features came from: 'database 24', 'extracted 13'; results
+    from before the column were all extracted."""
+    found = v.get("features") or {"extracted": v["queries_tried"]}
+    return ", ".join(f"{k} {n}" for k, n in found.items()) if v["descriptors"] else "–"
+
+
 def leaks_from(path: Path) -> dict[tuple[str, str], dict]:
     """(scene, variant label) -> leak block of bench/leak.py's JSON, when it has been run."""
     if not path.is_file():
@@ -270,12 +277,15 @@ def markdown(doc: dict, leaks: dict[tuple[str, str], dict] | None = None) -> str
         "`python bench/utility.py` (under `flock /tmp/heavy.lock`), seed "
         f"{doc['seed']}, one BLAS thread. Every registered image with a photo is a query, held "
         "out of the map (its observations leave every track; points then seen fewer than twice "
-        "are dropped; each point's descriptor comes from another image). SIFT as COLMAP "
-        "extracts it, mutual nearest neighbours + ratio 0.8, "
-        "`pycolmap.estimate_and_refine_absolute_pose` (12 px), localised at ≥ "
-        f"{u.MIN_INLIERS} inliers. Recall R1-R3 is over all queries tried; median errors are "
-        "over the localised ones. s/query: leave-one-out + matching + pose for that variant; "
-        "SIFT s/query is paid once per photo (cached across variants). Leak: the mean leak "
+        "are dropped; each point's descriptor comes from another image). Features: where the "
+        "queries' keypoints and descriptors came from: `database`, the image's own stored "
+        "features (checked against the model, as `compare` takes them), or `extracted`, SIFT "
+        "as COLMAP extracts it from the photo (scenes without a database). Mutual nearest "
+        "neighbours + ratio 0.8, `pycolmap.estimate_and_refine_absolute_pose` (12 px), "
+        f"localised at ≥ {u.MIN_INLIERS} inliers. Recall R1-R3 is over all queries tried; "
+        "median errors are over the localised ones. s/query: leave-one-out + matching + pose "
+        "for that variant; features s/query: reading or extracting them, paid once per query "
+        "(cached across variants). Leak: the mean leak "
         "score of the same variant from bench/leak.py (bench/results/leak.json, its own "
         "cameras: up to 8 per scene at 256²), '–' where that bench did not run the scene.",
         "",
@@ -289,10 +299,10 @@ def markdown(doc: dict, leaks: dict[tuple[str, str], dict] | None = None) -> str
             f"{scene['extent']:.3g} map units"
             + (f" = {scene['extent'] * scene['scale']:.2f} m." if scene["scale"] else "."),
             "",
-            f"| variant | leak | points | observations | SIFT | tried | localised | R1 | R2 | R3 | "
-            f"med. rot. (°) | med. transl. ({units}) | med. transl. (% extent) | s/query | "
-            "SIFT s/query |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| variant | leak | points | observations | SIFT | features | tried | localised | "
+            f"R1 | R2 | R3 | med. rot. (°) | med. transl. ({units}) | med. transl. (% extent) | "
+            "s/query | features s/query |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for label, v in scene["variants"].items():
             trans = v["median_translation_m"] if scene["scale"] else v["median_translation"]
@@ -300,7 +310,7 @@ def markdown(doc: dict, leaks: dict[tuple[str, str], dict] | None = None) -> str
             lines.append(
                 f"| {label} | {_num(leak['mean'] if leak else None, '.3f')} | "
                 f"{v['points']:,} | {v['observations']:,} | "
-                f"{'yes' if v['descriptors'] else 'no'} | {v['queries_tried']} | "
+                f"{'yes' if v['descriptors'] else 'no'} | {_features(v)} | {v['queries_tried']} | "
                 f"{v['queries_localised']} | "
                 + " | ".join(_pct(t["recall"]) for t in v["recall"])
                 + f" | {_num(v['median_rotation_deg'], '.3f')} | {_num(trans, '.4f')} | "
@@ -308,7 +318,11 @@ def markdown(doc: dict, leaks: dict[tuple[str, str], dict] | None = None) -> str
                 f"{v['extract_seconds_per_query']:.3f} |"
             )
         reasons = {v["reason"] for v in scene["variants"].values() if v["reason"]}
-        lines += [""] + [f"Not localisable: {r}." for r in sorted(reasons)] + [""]
+        lines += [""] + [f"Not localisable: {r}." for r in sorted(reasons)]
+        failed = [
+            (k, v["failure_note"]) for k, v in scene["variants"].items() if v.get("failure_note")
+        ]
+        lines += [f"Failed, {label}: {note}." for label, note in failed] + [""]
     fast = {n: sc for n, sc in doc["scenes"].items() if "first_octave_0" in sc}
     if fast:
         lines += [
@@ -368,6 +382,9 @@ def main() -> None:
     ap.add_argument(
         "--from-json", action="store_true", help="only rewrite the .md from the .json (and leak)"
     )
+    ap.add_argument(
+        "--merge", action="store_true", help="keep the existing JSON's scenes not rerun here"
+    )
     args = ap.parse_args()
     if args.from_json:
         doc = json.loads(args.out.with_suffix(".json").read_text())
@@ -384,19 +401,25 @@ def main() -> None:
     scenes_loaded |= {name: cache_scene(args.cache / name, args.seed) for name in names}
     for name, loaded in scenes_loaded.items():
         doc["scenes"][name] = run_scene(name, loaded, args.queries, args.seed)
+    old = json.loads(args.out.with_suffix(".json").read_text()) if args.merge else None
+    if old is not None:  # the scenes this run did not redo, as they were
+        doc["scenes"] = {**old["scenes"], **doc["scenes"]}
     largest = max(scenes_loaded.items(), key=lambda s: s[1][0].num_points)
-    name, (sfm, descriptors, settings, _) = largest
-    # Distractors come from the other scenes, never from this one's own points.
-    pool = np.concatenate(
-        [loaded[1].descriptors for other, loaded in scenes_loaded.items() if other != name]
-    )
-    query = u.queries_from_map(sfm, 1, args.seed)[0]
-    feats = u.extract_query_features(query.photo, settings)
-    _, ids, idxs = u.held_out_points(sfm, query.image_id, np.random.default_rng(args.seed))
-    doc["matcher_scene"] = name
-    doc["matchers"] = time_matchers(
-        feats.descriptors, descriptors.lookup(ids, idxs), pool, args.seed
-    )
+    name, (sfm, descriptors, settings, _, _) = largest
+    if old is not None and old["matcher_scene"] not in scenes_loaded:
+        doc["matcher_scene"], doc["matchers"] = old["matcher_scene"], old["matchers"]
+    else:
+        # Distractors come from the other scenes, never from this one's own points.
+        pool = np.concatenate(
+            [loaded[1].descriptors for other, loaded in scenes_loaded.items() if other != name]
+        )
+        query = u.queries_from_map(sfm, 1, args.seed)[0]
+        feats = u.extract_query_features(query.photo, settings)
+        _, ids, idxs = u.held_out_points(sfm, query.image_id, np.random.default_rng(args.seed))
+        doc["matcher_scene"] = name
+        doc["matchers"] = time_matchers(
+            feats.descriptors, descriptors.lookup(ids, idxs), pool, args.seed
+        )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(markdown(doc, leaks_from(args.leak)))
     args.out.with_suffix(".json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")

@@ -113,6 +113,7 @@ class Request:
     baseline: Path | None = None  # the previous release's summary.json: scan its cameras
     markdown: Path | None = None  # also write a markdown summary there
     artifact: str | None = None  # the CI artifact the report folder is uploaded as
+    tour: bool = False  # scan: a short tour in the report, and full-size images behind thumbnails
 
 
 @dataclass
@@ -136,9 +137,11 @@ def scan(
     database: str | Path | None = None,
     images: str | Path | None = None,
     reporter: Reporter | None = None,
+    tour: bool = False,
     **options,
 ) -> dict:
-    """`sfmaudit scan`: the summary.json of attacking `map` (options: `ScanOptions` fields)."""
+    """`sfmaudit scan`: the summary.json of attacking `map` (options: `ScanOptions` fields;
+    `tour`: a short video through the map in the report)."""
     opts = _options(options, jobs)
     spec = StripSpec.parse(list(strip), keep=keep, seed=opts.seed) if strip or keep < 1 else None
     request = Request(
@@ -151,6 +154,7 @@ def scan(
         images=_path(images),
         jobs=jobs,
         ray=ray,
+        tour=tour,
     )
     return audit(request, reporter).summary
 
@@ -215,6 +219,8 @@ def audit(request: Request, reporter: Reporter | None = None) -> Audit:
 
     say = reporter or Silent()
     options = request.options
+    if request.tour:  # the tour's report also opens every camera's images at full size
+        options = replace(options, full_size=True)
     previous = Baseline.load(request.baseline) if request.baseline is not None else None
     if previous is None and any(t.delta for t in request.gate.thresholds):
         raise OptionError("--fail-on", "delta_ thresholds need --baseline PREVIOUS/summary.json")
@@ -262,7 +268,8 @@ def audit(request: Request, reporter: Reporter | None = None) -> Audit:
         summary["settings"] = plan.settings
         if previous is not None:
             apply_baseline(summary, previous, plan.gate.thresholds, new, gone)
-        write_report(folder, summary, plan.gate.thresholds)
+        tour = _tour(say, folder, plan, request.jobs) if request.tour else None
+        write_report(folder, summary, plan.gate.thresholds, tour)
         folder.commit()
         _markdown(summary, request)
     return Audit(summary, plan, results)
@@ -291,6 +298,8 @@ def _load(stack: contextlib.ExitStack, request: Request, say: Reporter) -> SfmMa
     with say.loading("loading map"):
         sfm = load_map(source, request.options.seed)
     say.note("; ".join(f"{k}: {v or 'none found'}" for k, v in source.resolved().items()))
+    for text in sfm.notes:  # e.g. a database refused for some images, a photo over the limit
+        say.note(text)
     return sfm
 
 
@@ -306,6 +315,7 @@ def _scan(
         for i, result in run_views(plan, jobs=jobs, cluster=cluster, progress=advance):
             thumbs[i].append(write_thumbs(folder, i, result))
             result.thumbs = {}  # on disk now; 200 cameras of arrays need not stay in memory
+            result.full = {}
             results[i].append(result)
     done = len(results[0])
     if done < len(plan.views):
@@ -464,3 +474,70 @@ def search_audit(request: Request, budget, reporter: Reporter | None = None) -> 
         folder.commit()
         _markdown(summary, request)
     return Audit(summary, found.plan, found.results)
+
+
+# ---------------------------------------------------------------- tours
+
+
+def tour(
+    map: str | Path | SfmMap,
+    out: str | Path = "tour.mp4",
+    *,
+    specs: Sequence[StripSpec | None] = (None,),
+    jobs: int = 1,
+    ray: str | None = None,
+    database: str | Path | None = None,
+    images: str | Path | None = None,
+    reporter: Reporter | None = None,
+    bar=None,
+    **options,
+) -> dict:
+    """`sfmaudit tour`: a video through `map` at `out` and tour.json beside it; returns the
+    record tour.json holds. Options: `tour.TourSettings` and `ScanOptions` fields; `specs`:
+    the baseline and the side-by-side variants (`tour.tour_specs`).
+
+        api.tour("project/", "tour.mp4", frames=60, fps=6, path="orbit")
+    """
+    from dataclasses import fields
+
+    from .cluster import RayScan
+    from .tour import TourSettings, check_out, run_tour, silent_bar, tour_plan, video_path
+
+    video_path(Path(out))  # a format this machine cannot write fails before the map loads
+    names = {f.name for f in fields(TourSettings)}
+    settings = TourSettings(**{k: v for k, v in options.items() if k in names})
+    rest = {k: v for k, v in options.items() if k not in names or k in ("size", "frame")}
+    # No gallery and no virtual views: the tour makes its own viewpoints and ranks no photo.
+    opts = _options({**rest, "size": settings.size, "reid": False, "virtual": 0}, jobs)
+    say = reporter or Silent()
+    request = Request(map, tuple(specs), opts, database=_path(database), images=_path(images))
+    cluster = RayScan.connect(ray, opts) if ray else None
+    try:
+        with contextlib.ExitStack() as stack:
+            sfm = _load(stack, request, say)
+            check_out(Path(out), _protected(sfm.source))
+            plan, note = tour_plan(sfm, list(specs), opts, settings)
+            for v in plan.variants:
+                if v.attack.fallback:
+                    say.fallback(v)
+            say.note(note)
+            if cluster is not None:
+                say.note("Ray cluster: one frame per task")
+            run = bar or silent_bar
+            done = run_tour(
+                plan, Path(out), settings, jobs=jobs, cluster=cluster, bar=run, note=note
+            )
+    finally:
+        if cluster is not None and cluster.owned:
+            cluster.ray.shutdown()
+    return done.record
+
+
+def _tour(say: Reporter, folder: ReportFolder, plan: ScanPlan, jobs: int) -> dict:
+    """`scan --tour`: a short tour of the scan into the report folder (forked workers: a Ray
+    scan's cluster is released once the cameras are done)."""
+    from .tour import REPORT_FRAMES, frame_bar, report_tour, silent_bar
+
+    bar = frame_bar() if say.bars else silent_bar
+    say.note(f"a {REPORT_FRAMES}-frame tour for the report")
+    return report_tour(folder.tmp, plan, jobs=jobs, bar=bar)

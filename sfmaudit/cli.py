@@ -13,6 +13,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from . import __version__
+from .consistency import check_facts
 from .errors import InputError
 from .sfmmap import load_map, map_facts
 from .source import open_source
@@ -73,6 +74,8 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     with open_source(map_spec, database, images, progress=not as_json) as source:
         sfm = load_map(source, seed, read_descriptors=False)  # checked, not read: facts only
         facts = {**map_facts(sfm), "resolved": source.resolved()}
+        if sfm.keypoint_checks:  # whether the database's keypoints are the model's, per image
+            facts["database_check"] = check_facts(sfm.keypoint_checks, sfm.images)
     if as_json:
         click.echo(json.dumps(facts, indent=2))
         return
@@ -92,6 +95,8 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     shapes = "yes (scale, orientation)"
     table.add_row("keypoint shapes", shapes if attrs.get("keypoint_shapes") else "no")
     table.add_row("photos", f"{attrs['photos']} of {facts['registered_images']}")
+    if facts.get("database_check"):
+        table.add_row("database keypoints", _check_row(facts["database_check"]))
     t = facts["track_length"]
     table.add_row(
         "track length", f"mean {t['mean']:.2f}, median {t['median']:g}, {t['min']}–{t['max']}"
@@ -106,6 +111,19 @@ def info(map_spec: str, database: Path | None, images: Path | None, seed: int, a
     for note in facts["notes"]:
         table.add_row("note", note)
     Console().print(table)
+
+
+def _check_row(check: dict) -> str:
+    """'24 of 24 images match the model' or the verdicts' counts (see the notes)."""
+    if check["exact"] == check["checked"]:
+        return f"{check['exact']} of {check['checked']} images match the model"
+    counts = [
+        f"{check[k]} {label}"
+        for k, label in (("exact", "match"), ("scaled", "rescaled"), ("refused", "[red]refused[/]"))
+        if check[k]
+    ]
+    counts += [f"{check['unchecked']} unchecked"] if check["unchecked"] else []
+    return f"{', '.join(counts)} of {check['checked']} images (see notes)"
 
 
 @main.command(name="strip")
@@ -141,9 +159,10 @@ def strip_cmd(map_spec, out, database, images, seed, items, keep, force):
 def _register_subcommands() -> None:
     """Attach commands defined in their own modules (none of them imports torch at load time)."""
     from .scan_cli import compare, scan
+    from .tour import tour
     from .train.cli import train
 
-    for command in (scan, compare, train):
+    for command in (scan, compare, tour, train):
         main.add_command(command)
 
 

@@ -41,6 +41,7 @@ REID_KEY = "reid"
 COVISIBLE_SHARE = 0.5
 TOP_K = (1, 5)
 BATCH = 8
+SHRINK_FIRST = 4  # a photo this many times the net's side is shrunk in uint8 before float32
 
 
 @dataclass(frozen=True)
@@ -184,17 +185,28 @@ def embed_map_photos(net: ReidNet, sfm: SfmMap) -> tuple[list[int], np.ndarray]:
         if path is None:
             continue
         try:
-            bgr = read_bgr(path)
+            bgr = read_bgr(path, (net.size, net.size))  # a large JPEG decodes reduced
         except InputError:  # the scan reports the unusable photo on its own camera
             continue
         ids.append(image_id)
         # Shrunk at once: a thousand full-size photos must not be held in memory together.
-        batch.append(preprocess(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), net.size).transpose(1, 2, 0))
+        rgb = cv2.cvtColor(_shrunk(bgr, net.size), cv2.COLOR_BGR2RGB)
+        batch.append(preprocess(rgb, net.size).transpose(1, 2, 0))
         if len(batch) == BATCH:
             parts.append(net.embed(batch))
             batch = []
     parts.append(net.embed(batch))
     return ids, np.concatenate(parts)
+
+
+def _shrunk(image: np.ndarray, size: int) -> np.ndarray:
+    """`image`, its short side brought to twice `size` in uint8 if it is far larger: its float32
+    copy in `preprocess` would take 12 bytes a pixel (a PNG decodes at full size)."""
+    h, w = image.shape[:2]
+    if min(h, w) <= SHRINK_FIRST * size:
+        return image
+    scale = 2 * size / min(h, w)
+    return cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
 
 
 def gallery_rows(gallery_ids: list[int], image_ids: set[int]) -> set[int]:

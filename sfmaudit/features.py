@@ -17,6 +17,8 @@ import numpy as np
 import pycolmap
 
 from . import database as db
+from .features_h5 import HlocFeatures
+from .opensfm import OpenSfmFeatures
 
 if TYPE_CHECKING:
     from .source import MapSource
@@ -145,6 +147,8 @@ class ColmapDatabase:
 # The stores `open_store` tries, in order (hloc-style: one line per format).
 STORES: dict[str, type[FeatureStore]] = {
     ColmapDatabase.name: ColmapDatabase,
+    HlocFeatures.name: HlocFeatures,
+    OpenSfmFeatures.name: OpenSfmFeatures,
 }
 
 

@@ -8,12 +8,14 @@ sampled through exactly this matrix, so pasting its output back needs nothing el
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from .consistency import KeypointCheck, check_image
 from .errors import InputError
 from .features import FeatureStore, as_store
 
@@ -161,20 +163,43 @@ def camera_keypoints(
     )
 
 
+def rescaled(keypoints: CameraKeypoints, scale: tuple[float, float]) -> CameraKeypoints:
+    """`keypoints` in pixels `scale` (x, y) times larger: positions and shapes."""
+    if scale == (1.0, 1.0):
+        return keypoints
+    s = np.asarray(scale, np.float64)
+    frames = s[None, :, None] * keypoints.frames  # diag(scale) @ frame
+    return CameraKeypoints(keypoints.xy * s, frames, keypoints.descriptors, keypoints.rows)
+
+
+def image_check(sfm, image_id: int, keypoints: np.ndarray, checks: Mapping) -> KeypointCheck:
+    """The consistency verdict on `image_id`'s stored keypoint rows: the one made at load,
+    else made now (a store built without the map's checks is checked all the same)."""
+    found = checks.get(image_id)
+    if found is not None:
+        return found
+    image = sfm.images.get(image_id)
+    xy = None if image is None else image.points2D_xy
+    return check_image(xy, None if image is None else image.points2D_point3D_ids, keypoints)
+
+
 @dataclass(frozen=True)
 class StoreKeypoints:
     """Where the release's keypoint shapes are: a feature store, read one image at a time.
 
     `observed_only`: only keypoints that the map's tracks observe (a subsampled release ships
-    no others); otherwise every keypoint the store holds, matched or not.
+    no others); otherwise every keypoint the store holds, matched or not. An image whose stored
+    keypoints are not the model's (consistency.py) reads as None, or rescaled to its pixels.
     """
 
     store: FeatureStore
     db_ids: dict[int, int]  # map image_id -> the store's image id
     observed_only: bool = False
+    checks: Mapping[int, KeypointCheck] = field(default_factory=dict, compare=False)
 
     def read(self, sfm, image_id: int) -> CameraKeypoints | None:
-        """The keypoints of map image `image_id`, or None when the store has none."""
+        """The keypoints of map image `image_id` in the model's pixels, or None when the store
+        has none or they belong to another image geometry."""
         db_id = self.db_ids.get(image_id)
         if db_id is None:
             return None
@@ -186,7 +211,10 @@ class StoreKeypoints:
                 self.store.path,
                 f"image_id {db_id} has {len(kp)} keypoints but {len(desc)} descriptors",
             )
-        found = camera_keypoints(kp, desc)
+        check = image_check(sfm, image_id, kp, self.checks)
+        if not check.usable:
+            return None
+        found = rescaled(camera_keypoints(kp, desc), check.scale)
         return found.observed(sfm, image_id) if self.observed_only else found
 
 
@@ -223,13 +251,16 @@ def near_observations(xy: np.ndarray, sfm, image_id: int) -> np.ndarray:
     return np.isfinite(dist)
 
 
-def store_keypoints(store: FeatureStore, names: dict[int, str]) -> StoreKeypoints | None:
-    """The store's keypoint shapes of the images `names` (map id -> name), None if it has none."""
+def store_keypoints(
+    store: FeatureStore, names: dict[int, str], checks: Mapping[int, KeypointCheck] | None = None
+) -> StoreKeypoints | None:
+    """The store's keypoint shapes of the images `names` (map id -> name), None if it has none;
+    `checks`: the map's consistency verdicts (made on each read where absent)."""
     if not store.has_shapes():
         return None
     by_name = store.image_ids()
     ids = {i: by_name[n] for i, n in names.items() if n in by_name}
-    return StoreKeypoints(store, ids) if ids else None
+    return StoreKeypoints(store, ids, checks=dict(checks or {})) if ids else None
 
 
 def database_keypoints(

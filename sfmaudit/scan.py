@@ -20,6 +20,7 @@ from .attack import (
     ViewContext,
     planned_attacks,
 )
+from .consistency import camera_note
 from .errors import InputError
 from .leak import GREY, Candidate, Reference, best_leak, reference_of
 from .plan import ScanPlan
@@ -202,6 +203,10 @@ def scan_one_view(
 ) -> list[CameraResult]:
     """Every variant's result at one view (the photo read once, reconstructions shared)."""
     photo, note, photo_s = load_view_photo(view, plan.size)
+    if view.image_id is not None and getattr(plan.sfm, "keypoint_checks", None):
+        # A database refused or rescaled for this image says so beside the camera's scores.
+        checked = camera_note(plan.sfm.keypoint_checks, view.image_id)
+        note = "; ".join(n for n in (note, checked) if n) or None
     target = None if photo is None else Target.of(photo)  # once per view, not per variant
     memo: Memo = {}  # variants holding the same points share their reconstructions
     out = []
@@ -218,6 +223,28 @@ def scan_one_view(
             embedding = plan.gallery.net.embed([result.image])[0]
             result.reid = identify(plan.gallery, plan.sfm, view.image_id, embedding)
             result.timings["reid_s"] = time.perf_counter() - start
+        if plan.full_size:  # the report links each thumbnail to these (written, then dropped)
+            result.full = _full_size(result, photo, variant.colour)
         result.image = None  # 200 cameras of full-size images need not stay in memory
         out.append(result)
     return out
+
+
+def _full_size(
+    result: CameraResult, photo: np.ndarray | None, colour: np.ndarray | None
+) -> dict[str, np.ndarray]:
+    """The reconstruction, the photo and the best flat guess at the scan's size, RGB u8."""
+    if result.image is None:
+        return {}
+    full = {"recon": _u8(result.image)}
+    if photo is not None:
+        full["photo"] = _u8(photo)
+    if result.reference is not None and photo is not None:
+        flat = colour if result.reference.best == "mean colour" and colour is not None else GREY
+        full["reference"] = _u8(np.full(photo.shape, flat, np.float32))
+    return full
+
+
+def _u8(image: np.ndarray) -> np.ndarray:
+    """An image in [0, 1] as RGB u8."""
+    return np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)

@@ -329,11 +329,22 @@ def _execute(
         baseline=opts["baseline"],
         markdown=opts["markdown"],
         artifact=opts["artifact"],
+        tour=opts.get("tour", False),
     )
     try:
         return ui, run(request, ui).summary
     except OptionError as e:
         raise click.BadParameter(str(e), param_hint=f"'{e.option}'") from None
+
+
+def _say_unscored(ui: Ui, summary: dict, most: int = 5) -> None:
+    """One line per camera that cost the map a score (a bad photo, a refused database)."""
+    lost = [c for c in summary["cameras"] if not c["scored"] and c.get("note")]
+    lost = [c for c in lost if c["note"] != "no photo" and c["kind"] == "registered"]
+    for camera in lost[:most]:
+        ui.note(f"{camera['name']}: not scored: {camera['note']}")
+    if len(lost) > most:
+        ui.note(f"... and {len(lost) - most} more cameras not scored (the report lists them)")
 
 
 def _say_change(ui: Ui, summary: dict) -> None:
@@ -417,6 +428,13 @@ def _strip_spec(items: tuple[str, ...], keep: float, seed: int) -> StripSpec | N
     show_default=True,
     help="Scan a seeded subsample keeping this fraction of the points.",
 )
+@click.option(
+    "--tour",
+    is_flag=True,
+    help="Add a short video through the map to report.html (60 frames at 256², 6 fps; "
+    "sfmaudit tour makes longer ones), and open each camera's reconstruction, reference and "
+    "photo at full size from its thumbnail. Needs the tour extra for MP4.",
+)
 @click.pass_context
 def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     """Attack MAP at every registered camera and report how much of the scene leaks.
@@ -434,6 +452,7 @@ def scan(ctx: click.Context, map_spec: str, **opts) -> None:
     spec = _strip_spec(opts["strip_items"], opts["keep"], opts["seed"])
     ui, summary = _execute(ctx, map_spec, opts, [spec], compare=False)
     print_scan(ui, summary)
+    _say_unscored(ui, summary)
     _say_change(ui, summary)
     detail = "; ".join(summary["triggered"]) or (
         "no threshold crossed" if summary["verdict"] == "pass" else "nothing measured"

@@ -202,13 +202,111 @@ def _measure(guess: Guess) -> Scores:
     return Scores(**{m.name: m.measure(guess) for m in of_kind(IMAGE)})
 
 
-def read_bgr(path: Path) -> np.ndarray:
-    """The photo at `path` as COLMAP sees it: BGR uint8, EXIF orientation ignored."""
+MAX_PHOTO_PIXELS = 1 << 27  # 134 megapixels: past any camera an SfM map is made with
+REDUCE_MARGIN = 2  # a reduced decode keeps at least twice the pixels it is scored at
+_REDUCED = {
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+}
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(head: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, walking the markers before it."""
+    at = 2
+    while at + 9 <= len(head):
+        if head[at] != 0xFF:
+            return None
+        marker = head[at + 1]
+        if marker == 0xFF:  # fill byte
+            at += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+            at += 2
+            continue
+        if marker in _JPEG_SOF:
+            return int.from_bytes(head[at + 7 : at + 9], "big"), int.from_bytes(
+                head[at + 5 : at + 7], "big"
+            )
+        at += 2 + int.from_bytes(head[at + 2 : at + 4], "big")
+    return None
+
+
+def _pil_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) by Pillow's lazy open, where Pillow is installed (it reads the header)."""
+    try:
+        from PIL import Image
+    except ImportError:
+        return None
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except Exception:  # a format Pillow cannot size: OpenCV's own limit decides
+        return None
+
+
+def photo_size(path: Path, head: bytes | None = None) -> tuple[int, int] | None:
+    """(width, height) of a photo from its header, without decoding it (None: unknown)."""
+    if head is None:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    if head[:3] == b"\xff\xd8\xff":
+        found = _jpeg_size(head)
+        if found is None and len(head) >= 1 << 16:  # a long EXIF block: the frame comes later
+            with open(path, "rb") as f:
+                found = _jpeg_size(f.read(1 << 22))
+        return found
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    return _pil_size(path)
+
+
+def check_photo_size(path: Path, size: tuple[int, int] | None) -> None:
+    """Raise InputError for a photo over MAX_PHOTO_PIXELS, before anything decodes it."""
+    if size is not None and size[0] * size[1] > MAX_PHOTO_PIXELS:
+        w, h = size
+        raise InputError(
+            path,
+            f"photo is {w}x{h} ({w * h / 1e6:.0f} megapixels), over the "
+            f"{MAX_PHOTO_PIXELS / 1e6:.0f}-megapixel limit: not decoded",
+        )
+
+
+def _reduction(size: tuple[int, int] | None, jpeg: bool, need: tuple[int, int] | None) -> int:
+    """The JPEG decoder's reduction (1, 2, 4 or 8) that still keeps REDUCE_MARGIN x `need`."""
+    if not jpeg or size is None or need is None:
+        return 1
+    for factor in (8, 4, 2):
+        if all(s // factor >= REDUCE_MARGIN * n for s, n in zip(size, need, strict=True)):
+            return factor
+    return 1
+
+
+def read_bgr(path: Path, need: tuple[int, int] | None = None) -> np.ndarray:
+    """The photo at `path` as COLMAP sees it: BGR uint8, EXIF orientation ignored.
+
+    `need` (width, height): the pixels it will be scaled to; a JPEG far larger is decoded
+    reduced (libjpeg scales in the DCT), so a 50-megapixel photo scored at 256 px costs its
+    eighth. A photo over MAX_PHOTO_PIXELS by its header is refused before decoding.
+    """
     # COLMAP reads raw pixels, ignoring EXIF orientation; so must we, or poses will not match.
     # np.fromfile + imdecode, not cv2.imread, which fails on non-ASCII paths on Windows.
-    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
-    data = np.fromfile(path, np.uint8) if Path(path).is_file() else None
-    image = None if data is None or data.size == 0 else cv2.imdecode(data, flags)
+    if not Path(path).is_file():
+        raise InputError(path, "not a readable image")
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    size = photo_size(path, head)
+    check_photo_size(path, size)  # before the file is read whole, let alone decoded
+    data = np.fromfile(path, np.uint8)
+    if data.size == 0:
+        raise InputError(path, "not a readable image")
+    factor = _reduction(size, head[:3] == b"\xff\xd8\xff", need)
+    flags = (_REDUCED[factor] if factor > 1 else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
+    try:
+        image = cv2.imdecode(data, flags)
+    except cv2.error:  # OpenCV's own limits (2^30 pixels) on a format with no header read
+        image = None
     if image is None:
         raise InputError(path, "not a readable image")
     return image
@@ -216,7 +314,7 @@ def read_bgr(path: Path) -> np.ndarray:
 
 def load_photo(path: Path, crop: Crop) -> np.ndarray:
     """The photo at `path`, scaled and cropped like the points, RGB float32 in [0, 1]."""
-    image = read_bgr(path)
+    image = read_bgr(path, (crop.resized_w, crop.resized_h))
     h, w = image.shape[:2]
     if abs(w / h - crop.width / crop.height) > _ASPECT_TOL * crop.width / crop.height:
         raise InputError(path, f"photo is {w}x{h}, its camera is {crop.width}x{crop.height}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tempfile
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -13,6 +14,7 @@ import numpy as np
 import pycolmap
 
 from .colmap_io import ColmapModel, PointArrays, check_tracks
+from .consistency import KeypointCheck, check_notes, check_store
 from .errors import InputError, shorten
 from .features import FeatureStore, as_store, source_store
 from .keypoints import ArrayKeypoints, StoreKeypoints, store_keypoints
@@ -65,6 +67,8 @@ class SfmMap:
     keypoints: StoreKeypoints | ArrayKeypoints | None = None
     # Loaded to describe (`info`): the database's descriptors were checked, not read.
     descriptors_unread: bool = False
+    # Whether each image's stored keypoints are the model's (consistency.py), by image id.
+    keypoint_checks: Mapping[int, KeypointCheck] = field(default_factory=dict)
 
     @property
     def num_points(self) -> int:
@@ -431,6 +435,7 @@ def build_map(
     images = _images(model)
     notes = []
     descriptors = keypoints = None
+    checks: dict[int, KeypointCheck] = {}
     store = source_store(source)
     if store is None:
         notes.append("no database.db: the map has no descriptors")
@@ -442,8 +447,10 @@ def build_map(
         )
         notes += [note] if note else []
         if descriptors is not None:
-            usable = {i: n for i, n in names.items() if i not in unusable}
-            keypoints = store_keypoints(store, usable)
+            usable = {i: im for i, im in images.items() if i not in unusable}
+            checks = check_store(store, usable, store.image_ids())
+            notes += check_notes(checks, images)
+            keypoints = store_keypoints(store, {i: im.name for i, im in usable.items()}, checks)
     rgb = points.rgb if _has_colour(points.rgb) else None
     if rgb is None:
         notes.append("all points share one colour: the map carries no colour")
@@ -462,6 +469,7 @@ def build_map(
         mean_reprojection_error=_mean(points.error),
         keypoints=keypoints,
         descriptors_unread=descriptors is not None and not read_descriptors,
+        keypoint_checks=checks,
     )
 
 
@@ -512,7 +520,7 @@ def map_facts(sfm: SfmMap) -> dict:
     models = Counter(f"{c.model.name} {c.width}x{c.height}" for c in sfm.cameras.values())
     photos = sum(sfm.photo_path(im) is not None for im in sfm.images.values())
     error = sfm.mean_reprojection_error
-    return {
+    facts = {
         "source": sfm.source.origin if sfm.source else None,
         "model_format": sfm.source.model_format if sfm.source else None,
         "points3D": sfm.num_points,
@@ -532,3 +540,17 @@ def map_facts(sfm: SfmMap) -> dict:
         "mean_reprojection_error": None if error is None or not np.isfinite(error) else error,
         "notes": list(sfm.notes) + _unusable_note(sfm),
     }
+    # What a reader or a features file says of itself (`facts()`: format, reconstructions,
+    # tracks; the store's under "features"), its "notes" added to the map's.
+    from .readers import reader_of  # the readers build on this module
+
+    source = sfm.source
+    describe = source is not None and getattr(reader_of(source), "facts", None)
+    store = source_store(source) if getattr(source, "features", None) else None
+    extra = [describe(sfm) if describe else {}]
+    extra += [{"features": store.facts()}] if hasattr(store, "facts") else []
+    for more in extra:
+        notes = more.pop("notes", []) + more.get("features", {}).pop("notes", [])
+        facts |= more
+        facts["notes"] += notes
+    return facts
