@@ -14,7 +14,7 @@ import numpy as np
 import pycolmap
 
 from .colmap_io import ColmapModel, PointArrays, check_tracks
-from .consistency import KeypointCheck, check_notes, check_store
+from .consistency import ORDER, KeypointCheck, check_notes, check_store
 from .errors import InputError, shorten
 from .features import FeatureStore, as_store, source_store
 from .keypoints import ArrayKeypoints, StoreKeypoints, store_keypoints
@@ -233,13 +233,15 @@ def _descriptors(
     seed: int,
     unusable: frozenset[int] = frozenset(),
     gather: bool = True,
+    misordered: frozenset[int] = frozenset(),
 ) -> tuple[np.ndarray | None, str | None]:
     """One SIFT descriptor per point from the feature store (or the database file `features`),
     or None with a note saying why; without `gather`, only checked against the model (an empty
     (0, 128) array when present).
 
     An image in `unusable` (a bad name, say) that the database lacks costs only its own
-    observations: points take their descriptor from another element of their track.
+    observations: points take their descriptor from another element of their track; so does
+    an image in `misordered`, whose database rows are not its observations' keypoints.
     """
     store = as_store(features)
     path = store.path
@@ -251,7 +253,8 @@ def _descriptors(
     counts = store.descriptor_counts(set(to_db.values()))  # checks every blob's size
     if not counts:
         return None, f"database {path.name} holds no SIFT descriptors"
-    chosen = _avoid(points, choose_track_elements(points.track_offsets, seed), missing)
+    avoid = missing | set(misordered)
+    chosen = _avoid(points, choose_track_elements(points.track_offsets, seed), avoid)
     image_of, kp_of = _chosen_keypoints(points, chosen)
     tops = _image_tops(path, image_of, kp_of, np.asarray(sorted(names), np.int64))
     for image_id in missing:  # seen by no other image: no descriptor to give (zeros)
@@ -442,13 +445,21 @@ def build_map(
     else:
         names = {i: im.name for i, im in images.items()}
         unusable = frozenset(i for i, im in images.items() if im.problem)
+        usable = {i: im for i, im in images.items() if i not in unusable}
+        ids = store.image_ids()
+        # Checked first: an image whose rows are in another order must not lend points its
+        # descriptors (looked up by keypoint index, they would be other keypoints').
+        checks = check_store(store, {i: im for i, im in usable.items() if im.name in ids}, ids)
+        misordered = frozenset(
+            i for i, c in checks.items() if not c.usable and (c.reason or "").startswith(ORDER)
+        )
         descriptors, note = _descriptors(
-            store, points, names, seed, unusable, gather=read_descriptors
+            store, points, names, seed, unusable, gather=read_descriptors, misordered=misordered
         )
         notes += [note] if note else []
-        if descriptors is not None:
-            usable = {i: im for i, im in images.items() if i not in unusable}
-            checks = check_store(store, usable, store.image_ids())
+        if descriptors is None:
+            checks = {}
+        else:
             notes += check_notes(checks, images)
             keypoints = store_keypoints(store, {i: im.name for i, im in usable.items()}, checks)
     rgb = points.rgb if _has_colour(points.rgb) else None

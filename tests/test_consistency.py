@@ -375,3 +375,35 @@ def test_the_check_is_cheap(base):
     checks = c.check_store(spy, usable, store.image_ids())  # no descriptor method to call
     assert len(checks) == len(sfm.images) and sum(calls) == len(sfm.images)
     assert affine_frames(store.keypoints({1})[1]).shape[1:] == (2, 2)
+
+
+def test_an_image_in_another_order_lends_no_point_its_descriptors(base, tmp_path):
+    seen = []
+
+    def first_only(kp, desc):
+        seen.append(len(seen))
+        return _shuffled(kp, desc) if len(seen) == 1 else (kp, desc)
+
+    _edit_keypoints(base / "database.db", tmp_path / "one.db", first_only)
+    sfm = _load(base, tmp_path / "one.db")
+    refused = {i for i, k in sfm.keypoint_checks.items() if not k.usable}
+    assert len(refused) == 1
+    # The true descriptor of every observation, from the intact database, by image name.
+    conn = sqlite3.connect(base / "database.db")
+    ids = dict(conn.execute("SELECT name, image_id FROM images").fetchall())
+    rows = dict(conn.execute("SELECT image_id, data FROM descriptors").fetchall())
+    true = {n: np.frombuffer(rows[i], np.uint8).reshape(-1, 128) for n, i in ids.items()}
+    starts, ends = sfm.track_offsets[:-1], sfm.track_offsets[1:]
+    for point in range(sfm.num_points):
+        elements = range(starts[point], ends[point])
+        others = [e for e in elements if sfm.track_image_ids[e] not in refused]
+        if not others:
+            continue
+        # Its descriptor is an observation's own, and not the misordered image's row.
+        assert any(
+            (
+                true[sfm.images[sfm.track_image_ids[e]].name][sfm.track_point2D_idxs[e]]
+                == sfm.descriptors[point]
+            ).all()
+            for e in others
+        )
