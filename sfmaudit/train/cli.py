@@ -411,6 +411,10 @@ def orient(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
     click.echo(json.dumps(best))
 
 
+# What the shipped head was trained on (`train keypoints` sets of ../shared/data/single).
+TRAIN_SETS_NOTE = "bsds500, imagenet_sample, sun_hays80, urban100 (single photos' SIFT)"
+
+
 @train.command(name="export-geometry")
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--out", type=DIR, default=Path("models"), show_default=True)
@@ -419,8 +423,8 @@ def export_geometry_cmd(run_dir: Path, out: Path, compact: Path | None) -> None:
     """Export the best keypoint-geometry head of RUN_DIR to OUT/geometry.onnx (and compact it)."""
     from .orient import compact_orient, export_geometry
 
-    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
-    entry = export_geometry(run_dir / "best.pt", out, {"log_records": len(log)})
+    sets = {"train": TRAIN_SETS_NOTE, "validation": "kodak24 (held out)"}
+    entry = export_geometry(run_dir / "best.pt", out, sets)
     if compact is not None:
         compact_orient(run_dir, compact)
     diff = entry["parity_max_abs_diff"]

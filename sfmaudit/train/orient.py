@@ -341,12 +341,18 @@ def compact_orient(run_dir: Path, out: Path) -> None:
 
 
 def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None) -> dict:
-    """`checkpoint`'s net as models_dir/geometry.onnx, recorded as the manifest's "geometry"."""
+    """`checkpoint`'s net as models_dir/geometry.onnx, recorded as the manifest's "geometry"
+    (its validation from the run's last.pt beside it, which keeps the best record)."""
     import onnxruntime as ort
 
     from .export_reid import sha256, write_manifest_key
 
     net, record = load_orient(checkpoint)
+    last = checkpoint.with_name("last.pt")
+    if last.is_file():  # best.pt holds weights and step only
+        state = torch.load(last, weights_only=False, map_location="cpu")
+        record["best"] = record["best"] or state.get("best")
+        record["config"] = state.get("config") or record["config"]
     path = models_dir / "geometry.onnx"
     rng = np.random.default_rng(0)
     n, k = 37, NEIGHBOURS
@@ -385,7 +391,9 @@ def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None
             "logits": f"Nx{BINS}: orientation bin b at b*{360 // BINS} degrees (COLMAP angle)",
             "log_scale": "N: log(scale / the median neighbour distance)",
         },
-        "training": {"steps": record["step"], **record["config"], "sets": sets},
+        # "steps": the cumulative steps behind these weights (a resumed run adds to them).
+        "training": {**record["config"], "schedule_steps": record["config"]["steps"]}
+        | {"steps": record["step"], "sets": sets},
         "validation": record["best"],
         "parity_max_abs_diff": diff,
     }
