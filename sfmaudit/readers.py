@@ -19,6 +19,7 @@ from . import database as db
 from .colmap_io import MODEL_FILES, read_model, read_points3D, read_reconstruction
 from .errors import InputError
 from .features import ColmapDatabase, FeatureStore
+from .opensfm import OpenSfmReader
 from .sfmmap import SfmMap, build_map
 
 if TYPE_CHECKING:
@@ -168,6 +169,7 @@ class ColmapReader:
 # The readers `open_source` asks, in order (hloc-style: one line per format).
 READERS: dict[str, MapReader] = {
     ColmapReader.name: ColmapReader(),
+    OpenSfmReader.name: OpenSfmReader(),
 }
 
 

@@ -79,6 +79,7 @@ class MapSource:
     images_dir: Path | None
     reader: str = "colmap"  # the readers.READERS entry that found the model and loads it
     features: Path | None = None  # keypoints and descriptors elsewhere (hloc's features.h5)
+    reconstruction: int = 0  # which of a file's reconstructions (OpenSfM's: 0 is the largest)
 
     def resolved(self) -> dict[str, str | None]:
         """Which model folder, database and photo folder the MAP resolved to, for people."""
@@ -109,7 +110,8 @@ def find_model(root: Path) -> tuple[str, Path, str]:
     raise InputError(
         root,
         "not a COLMAP model: no cameras.bin/cameras.txt, images.bin/images.txt "
-        "or points3D.bin/points3D.txt found in ., sparse/ or sparse/0/",
+        "or points3D.bin/points3D.txt found in ., sparse/ or sparse/0/ "
+        "(nor an OpenSfM reconstruction.json)",
     )
 
 
@@ -154,6 +156,11 @@ def _project_top(root: Path, model_dir: Path) -> Path:
     return top if top in model_dir.parents or top == model_dir else root
 
 
+# Where a reader's features live outside database.db, found as database.db is: OpenSfM's
+# features/ folder; hloc's features.h5 beside a COLMAP model (read in place of the database's).
+_FEATURES = {"opensfm": ("features", True)}
+
+
 def _source_at(
     origin: str,
     root: Path,
@@ -167,6 +174,9 @@ def _source_at(
     reader, folder, fmt = model
     top = top or _project_top(root.absolute(), folder.absolute())
     model_dir = folder.absolute()
+    name, is_dir = _FEATURES.get(reader, ("features.h5", False))
+    # A --database given by hand is what the user wants read, not a features.h5 nearby.
+    features = None if database and reader not in _FEATURES else name
     return MapSource(
         origin=origin,
         model_dir=folder,
@@ -174,6 +184,7 @@ def _source_at(
         database=database or _discover(model_dir, top, "database.db", want_dir=False),
         images_dir=images or _discover(model_dir, top, "images", want_dir=True),
         reader=reader,
+        features=features and _discover(model_dir, top, features, want_dir=is_dir),
     )
 
 
