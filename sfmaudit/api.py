@@ -111,6 +111,7 @@ class Request:
     require_recall: float | None = None
     command: str | None = None  # what summary.json records as the command
     baseline: Path | None = None  # the previous release's summary.json: scan its cameras
+    reconstruction: int = 0  # which of a file's reconstructions (OpenSfM: 0 the largest)
     markdown: Path | None = None  # also write a markdown summary there
     artifact: str | None = None  # the CI artifact the report folder is uploaded as
     tour: bool = False  # scan: a short tour in the report, and full-size images behind thumbnails
@@ -293,7 +294,13 @@ def _load(stack: contextlib.ExitStack, request: Request, say: Reporter) -> SfmMa
     if isinstance(request.map, SfmMap):
         return request.map
     source = stack.enter_context(
-        open_source(str(request.map), request.database, request.images, progress=say.bars)
+        open_source(
+            str(request.map),
+            request.database,
+            request.images,
+            progress=say.bars,
+            reconstruction=request.reconstruction,
+        )
     )
     with say.loading("loading map"):
         sfm = load_map(source, request.options.seed)
@@ -386,7 +393,7 @@ def search(
     *,
     strips: Sequence[str] = (),
     keeps: Sequence[float] = (),
-    budget: str | int = "12",
+    budget: str | int | None = None,
     queries: int | None = None,
     scale: float | None = None,
     require_recall: float | None = None,
@@ -398,8 +405,8 @@ def search(
 ) -> dict:
     """`sfmaudit compare --search`: `compare` of the given variants (none needed) and of the
     releases a beam search over the strips finds (search.py), within `budget` ('8' variants,
-    '10m'); summary.json's `search` block says what it cost."""
-    from .search import Budget
+    '10m'; None: search.DEFAULT_BUDGET); summary.json's `search` block says what it cost."""
+    from .search import DEFAULT_BUDGET, Budget
 
     opts = _options(options, 1)
     specs = variant_specs(strips, keeps, opts.seed) if strips or keeps else []
@@ -415,7 +422,7 @@ def search(
         utility=Utility(queries, scale),
         require_recall=require_recall,
     )
-    return search_audit(request, Budget.parse(budget), reporter).summary
+    return search_audit(request, Budget.parse(budget or DEFAULT_BUDGET), reporter).summary
 
 
 def search_audit(request: Request, budget, reporter: Reporter | None = None) -> Audit:

@@ -17,7 +17,7 @@ from .consistency import check_facts
 from .errors import InputError
 from .sfmmap import load_map, map_facts
 from .source import open_source
-from .strip import StripSpec, write_stripped
+from .strip import StripSpec, check_keep, write_stripped
 
 EXIT_USAGE = 2  # bad usage or bad input; 1 is reserved for "leak over threshold"
 
@@ -47,6 +47,13 @@ def map_options(func):
     @click.option("--database", type=click.Path(path_type=Path), help="COLMAP database.db.")
     @click.option("--images", type=click.Path(path_type=Path), help="Folder of source photos.")
     @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every choice.")
+    @click.option(
+        "--reconstruction",
+        type=click.IntRange(min=0),
+        default=0,
+        show_default=True,
+        help="Which reconstruction of a file holding several (OpenSfM): 0 is the largest.",
+    )
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         return func(*args, **kwargs)
@@ -69,9 +76,18 @@ def _yes(flag: bool) -> str:
 @click.argument("map_spec", metavar="MAP")
 @map_options
 @click.option("--json", "as_json", is_flag=True, help="Print the facts as JSON.")
-def info(map_spec: str, database: Path | None, images: Path | None, seed: int, as_json: bool):
+def info(
+    map_spec: str,
+    database: Path | None,
+    images: Path | None,
+    seed: int,
+    reconstruction: int,
+    as_json: bool,
+):
     """Describe MAP: points, images, cameras, attributes present, track lengths."""
-    with open_source(map_spec, database, images, progress=not as_json) as source:
+    with open_source(
+        map_spec, database, images, progress=not as_json, reconstruction=reconstruction
+    ) as source:
         sfm = load_map(source, seed, read_descriptors=False)  # checked, not read: facts only
         facts = {**map_facts(sfm), "resolved": source.resolved()}
         if sfm.keypoint_checks:  # whether the database's keypoints are the model's, per image
@@ -138,10 +154,12 @@ def _check_row(check: dict) -> str:
 )
 @click.option("--keep", type=float, default=1.0, help="Fraction of points to keep (seeded).")
 @click.option("--force", is_flag=True, help="Replace OUT if it holds an earlier stripped model.")
-def strip_cmd(map_spec, out, database, images, seed, items, keep, force):
+def strip_cmd(map_spec, out, database, images, seed, reconstruction, items, keep, force):
     """Write MAP without the stripped attributes to OUT: the model a release would ship."""
-    if not 0 < keep <= 1:
-        raise click.BadParameter(f"keep fraction must be in (0, 1], got {keep:g}", "--keep")
+    try:
+        check_keep(keep)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--keep") from None
     try:
         spec = StripSpec.parse(items, keep=keep, seed=seed)
     except ValueError as e:
@@ -150,7 +168,7 @@ def strip_cmd(map_spec, out, database, images, seed, items, keep, force):
         raise click.UsageError(
             "nothing to strip: give --strip color|sift|keypoints|keep=F or --keep F < 1"
         )
-    with open_source(map_spec, database, images) as source:
+    with open_source(map_spec, database, images, reconstruction=reconstruction) as source:
         sfm = load_map(source, seed)
         write_stripped(sfm, spec, out, force)
     click.echo(f"wrote {out} ({spec.label})")

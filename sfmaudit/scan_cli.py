@@ -203,6 +203,13 @@ def _options(*, attrs: bool) -> Callable:
                 "the mean leak says how sure that is.",
             ),
             click.option(
+                "--reconstruction",
+                type=click.IntRange(min=0),
+                default=0,
+                show_default=True,
+                help="Which reconstruction of a file holding several (OpenSfM): 0 is the largest.",
+            ),
+            click.option(
                 "--baseline",
                 type=click.Path(path_type=Path, dir_okay=False),
                 default=None,
@@ -327,6 +334,7 @@ def _execute(
         require_recall=opts.get("require_recall"),
         command=_command_line(ctx),
         baseline=opts["baseline"],
+        reconstruction=opts["reconstruction"],
         markdown=opts["markdown"],
         artifact=opts["artifact"],
         tour=opts.get("tour", False),

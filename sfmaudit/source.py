@@ -19,7 +19,7 @@ import zipfile
 import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
 from typing import BinaryIO
 
@@ -558,8 +558,16 @@ def open_source(
     *,
     limits: Limits = Limits(),
     progress: bool = True,
+    reconstruction: int = 0,
 ) -> Iterator[MapSource]:
-    """Resolve a MAP (folder, archive or http(s) URL); temp files are removed on exit."""
+    """Resolve a MAP (folder, archive or http(s) URL); temp files are removed on exit.
+
+    `reconstruction`: which of a file's reconstructions to read (0: the largest).
+    """
+    if reconstruction:
+        with open_source(spec, database, images, limits=limits, progress=progress) as found:
+            yield replace(found, reconstruction=reconstruction)
+        return
     origin = str(spec)
     database = _given(database, want_dir=False)
     images = _given(images, want_dir=True)

@@ -448,6 +448,10 @@ def test_every_reconstruction_is_listed_and_one_is_chosen(twin, tmp_path):
         assert other.num_points == 10 and len(other.images) == 2
         with pytest.raises(InputError, match="has 2 reconstructions, no reconstruction 2"):
             load_map(replace(source, reconstruction=2))
+    chosen = json.loads(run_cli("info", str(two), "--json", "--reconstruction", "1").out)
+    assert chosen["points3D"] == 10
+    run = run_cli("scan", str(two), "-o", str(tmp_path / "r"), "--reconstruction", "2", "-q")
+    assert run.code == 2 and "no reconstruction 2" in run.err
 
 
 def test_a_spherical_shot_is_attacked_through_named_perspective_crops(twin, tmp_path):
