@@ -116,11 +116,13 @@ def encode_png(rgb: np.ndarray) -> bytes:
 
 
 def write_thumbs(folder: ReportFolder, variant_index: int, result: CameraResult) -> dict[str, str]:
-    """Write one result's thumbnails (the photo once per view); returns kind -> relative path."""
+    """Write one result's thumbnails and, when kept (`ScanOptions.full_size`), its full-size
+    images beside them (the photo once per view); returns kind -> relative path."""
     paths = {}
-    for kind, image in result.thumbs.items():
-        if kind == "photo":
-            rel = f"thumbs/{result.view.index:04d}_photo.png"
+    full = ((f"{kind}_full", image) for kind, image in result.full.items())
+    for kind, image in [*result.thumbs.items(), *full]:
+        if kind.startswith("photo"):
+            rel = f"thumbs/{result.view.index:04d}_{kind}.png"
             if not (folder.tmp / rel).exists():
                 folder.write(rel, encode_png(image))
         else:
@@ -301,35 +303,31 @@ def rule_text(rule: dict) -> str:
 def failure_reason(util: dict | None) -> str | None:
     """Why the variant's queries failed to localise, as the utility check says (None: unsaid).
 
-    The variant's own `reason` first; else per-query reasons (a `failures` block or each
-    query's `reason`), counted.
+    The variant's own `reason` first, then its note on how most queries failed
+    (`failure_note`, `failure_reason`); else the queries' own reasons, counted.
     """
     if not util:
         return None
-    if util.get("reason"):
-        return util["reason"]
+    for key in ("reason", "failure_note", "failure_reason"):
+        if isinstance(util.get(key), str) and util[key]:
+            return util[key]
     counted: Counter[str] = Counter()
-    _count_reasons(util.get("failures"), counted)
     for query in util.get("per_query") or []:
-        _count_reasons(query.get("reason") or query.get("failure"), counted)
+        why = _why(query.get("failure") or query.get("reason"))
+        if why:
+            counted[why] += 1
     tried = util.get("queries_tried")
-    shown = [f"{why} ({n} of {tried})" if tried else why for why, n in counted.most_common(2)]
+    shown = [f"{why} ({n} of {tried} queries)" for why, n in counted.most_common(2)]
     return "; ".join(shown) or None
 
 
-def _count_reasons(value: object, counted: Counter[str]) -> None:
-    """Add the reasons in `value` (a text, {reason: count}, or a list of either) to `counted`."""
-    if isinstance(value, str) and value:
-        counted[value] += 1
-    elif isinstance(value, dict):
-        if "reason" in value:
-            _count_reasons(value["reason"], counted)
-            return
-        for why, n in value.items():
-            counted[str(why)] += n if isinstance(n, int) else len(n) if isinstance(n, list) else 1
-    elif isinstance(value, list):
-        for item in value:
-            _count_reasons(item, counted)
+def _why(value: object) -> str | None:
+    """A query's failure as text, its numbers left out so that alike failures count together."""
+    if isinstance(value, dict):
+        value = value.get("why") or value.get("reason") or value.get("kind")
+    if not isinstance(value, str) or not value:
+        return None
+    return re.sub(r"\s*\(.*\)\s*$", "", value) or value
 
 
 def exclusion(record: dict, rule: dict) -> str | None:
@@ -372,7 +370,8 @@ def rank_variants(records: list[dict], require_recall: float | None = None) -> d
 
 
 def _rank_key(record: dict) -> tuple:
-    """Useful first, then most leak removed; ties go to more recall, then fewer bytes."""
+    """Useful first, then most leak removed; ties go to more recall, fewer bytes, then fewer
+    attributes shipped (a tie in leak is often a variant raised to one it holds)."""
     size = release_bytes(record)
     recall = kept_recall(record)
     return (
@@ -380,6 +379,7 @@ def _rank_key(record: dict) -> tuple:
         -record["leakage_removed"],
         -(recall or 0.0),
         0 if size is None else size,
+        len(record.get("attrs") or ()),
     )
 
 
@@ -528,7 +528,7 @@ def search_cost_text(search: dict) -> str:
         f"search: {search['scanned']} variants scanned beside the baseline and "
         f"{search['given']} given ({search['contents']} point sets in all) of {search['space']} "
         f"releases in the space, in {search['rounds']} rounds; {len(search['skipped'])} localised "
-        f"below the recall rule and not scanned"
+        "and not scanned (below the recall rule, or dominated by one that strips more)"
     )
     if search["unexplored"]:
         text += f"; {search['unexplored']} left by the budget"
@@ -659,15 +659,23 @@ def compare_command(origin: str, attrs: tuple[str, ...], keypoints: bool = False
     return shlex.join([*args, "--keep", "0.5", "--keep", "0.2"])
 
 
-def write_report(folder: ReportFolder, summary: dict, thresholds: tuple[Threshold, ...]) -> None:
-    """summary.json, junit.xml and report.html into the (still temporary) folder."""
+def write_report(
+    folder: ReportFolder,
+    summary: dict,
+    thresholds: tuple[Threshold, ...],
+    tour: dict | None = None,
+) -> None:
+    """summary.json, junit.xml and report.html into the (still temporary) folder.
+
+    `tour`: a scan's tour (`tour.report_tour`), shown under its own heading.
+    """
     records = summary.get("variants") or [summary]
     if "variants" in summary:
         template, plot = "compare.html.j2", compare_plot(records, thresholds)
         advised = summary.get("recommended")
         plot = {**plot, "tradeoff": tradeoff_plot(records, summary.get("recall_rule"), advised)}
     else:
-        template, plot = "scan.html.j2", scan_plot(summary, thresholds)
+        template, plot = "scan.html.j2", {**scan_plot(summary, thresholds), "tour": tour}
     folder.write("summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     folder.write("junit.xml", junit_xml(records, summary["command"]))
     folder.write("report.html", render_html(template, summary, plot))
@@ -957,22 +965,7 @@ def tradeoff_plot(
             round(top + pad + inner_h * (1 - leak / top_leak), 1),
         )
 
-    dots = []
-    for k, (r, x, y) in enumerate(points):
-        px, py = at(x, y)
-        dots.append(
-            {
-                "x": px,
-                "y": py,
-                "r": _DOT if r["front"] else 3.5,
-                "label": r["label"],
-                "colour": PALETTE[k % len(PALETTE)] if r["front"] or k == 0 else "#999",
-                "title": f"{r['label']}: recall {x:.0%}, mean leak {y:.3f}"
-                + ("" if r["front"] else " (off the front)"),
-                "named": _named(r, k),
-                "priority": 0 if r["label"] == advised else 1 if k == 0 else 2 if r["front"] else 3,
-            }
-        )
+    dots = [_chart_dot(r, k, at(x, y), advised) for k, (r, x, y) in enumerate(points)]
     frame = (left, top, width - right, height - bottom)
     rule = _rule_line(rule, at, frame)
     obstacles = [(d["x"] - d["r"], d["y"] - d["r"], d["x"] + d["r"], d["y"] + d["r"]) for d in dots]
@@ -989,7 +982,7 @@ def tradeoff_plot(
     ticks_x = [{"x": at(v, 0)[0], "label": f"{v:.0%}"} for v in (0, 0.5, 1)]
     return {
         **_frame(width, height, left, right, top, bottom),
-        "dots": dots,
+        "dots": sorted(dots, key=lambda d: -d["priority"]),  # the advice drawn last, on top
         "labels": [lab for lab in labels if lab is not None],
         "unlabelled": [a[2] for a, lab in zip(anchors, labels, strict=True) if lab is None],
         "front_line": " ".join(f"{d['x']},{d['y']}" for d in front),
@@ -999,6 +992,34 @@ def tradeoff_plot(
         "ticks_x": ticks_x,
         "threshold": records[0]["utility"]["recall"][RECALL_AT]["label"],
     }
+
+
+def _chart_dot(record: dict, index: int, xy: tuple[float, float], advised: str | None) -> dict:
+    """One variant's point on the trade-off chart."""
+    leak, recall = record["aggregate"]["mean"]["leak"], kept_recall(record)
+    off = "" if record["front"] else " (off the front)"
+    priority = 2 if record["front"] else 3
+    return {
+        "x": xy[0],
+        "y": xy[1],
+        "r": _DOT if record["front"] else 3.5,
+        "label": record["label"],
+        "colour": _dot_colour(record, index, advised),
+        "title": f"{record['label']}: recall {recall:.0%}, mean leak {leak:.3f}{off}",
+        "named": _named(record, index),
+        # Whose label is placed first: the advice's, the baseline's, the front's, the others'.
+        "priority": 0 if record["label"] == advised else 1 if index == 0 else priority,
+    }
+
+
+def _dot_colour(record: dict, index: int, advised: str | None) -> str:
+    """Green for the advice, the palette's first colour for the baseline, the others' for the
+    front, grey off it."""
+    if record["label"] == advised:
+        return "#1b7f3b"
+    if index == 0:
+        return PALETTE[0]
+    return PALETTE[1 + index % (len(PALETTE) - 1)] if record["front"] else "#999"
 
 
 def _named(record: dict, index: int) -> bool:

@@ -27,7 +27,8 @@ from rich.text import Text
 
 from .metrics import IMAGE, of_kind
 from .plan import Variant
-from .report import kept_recall
+from .report import kept_recall, release_bytes, rule_text, search_cost_text, strength_text
+from .utility import FAILURES
 
 
 def _safe(text: object) -> str:
@@ -206,17 +207,55 @@ def print_scan(ui: Ui, summary: dict) -> None:
 
 
 def _recall_cell(record: dict) -> str:
-    """Recall at the middle threshold, or why there is none."""
+    """Recall at the middle threshold, with why most queries failed when they did."""
     util = record.get("utility")
     if not util:
         return "–"
     if util["reason"]:
         return "0% (no SIFT)" if not util["descriptors"] else "0%"
-    return f"{kept_recall(record):.0%}"
+    cell = f"{kept_recall(record):.0%}"
+    return f"{cell} ({util['failure_reason']})" if util.get("failure_reason") else cell
+
+
+def _print_recall_notes(ui: Ui, summary: dict) -> None:
+    """The table's footnote on recall: where queries' features came from, why queries failed."""
+    records = [r for r in summary["variants"] if r.get("utility")]
+    if not records:
+        return
+    base = records[0]["utility"]
+    sources = ", ".join(f"{n} {k}" for k, n in base.get("features", {}).items())
+    if sources:
+        ui.human.print(Text(f"recall: query features {sources}"))
+    for note in base.get("notes", []):
+        ui.human.print(Text(f"  {_safe(note)}", style="dim"))
+    for r in records:
+        util = r["utility"]
+        failed = [q for q in util.get("per_query", []) if q.get("failure")]
+        if util["reason"] or not failed:
+            continue
+        label = _safe(r["label"])
+        if util.get("failure_note"):  # most failed one way: that way, with its numbers
+            ui.human.print(Text(f"recall, {label}: {_safe(util['failure_note'])}"))
+            continue
+        kinds = ", ".join(f"{FAILURES[k]}: {n}" for k, n in util.get("failures", {}).items())
+        tried = util["queries_tried"]
+        ui.human.print(Text(f"recall, {label}: {len(failed)} of {tried} queries failed ({kinds})"))
+        for q in failed[:3]:
+            why = q["failure"]["why"]
+            ui.human.print(Text(f"  {_safe(q['name'])}: {_safe(why)}", style="dim"))
+
+
+def _rank_cell(record: dict, advised: str | None) -> Text:
+    """'1 ★' for the advice, '6 ✗' for a variant below the recall rule, else the rank."""
+    if not record["rank"]:
+        return Text("–")
+    if record["excluded"]:
+        return Text(f"{record['rank']} ✗", style="dim")
+    return Text(f"{record['rank']} ★" if record["label"] == advised else str(record["rank"]))
 
 
 def print_compare(ui: Ui, summary: dict) -> None:
-    """Variants side by side with deltas, ranked by leak removed."""
+    """Variants side by side with deltas: those that keep the recall first, by leak removed."""
     if not ui.tables:
         return
     table = Table(title=Text(f"sfmaudit compare — {_safe(summary['map']['source'])}"))
@@ -246,7 +285,7 @@ def print_compare(ui: Ui, summary: dict) -> None:
         agg, delta = r["aggregate"], r["delta"]
         reid = r["leak"].get("reid")
         table.add_row(
-            "base" if i == 0 else str(r["rank"] or "–"),
+            "base" if i == 0 else _rank_cell(r, summary.get("recommended")),
             Text(_safe(r["label"])),
             f"{r['attack']} {r['variant']}",
             _ci(r["leak"]["ssim"]),
@@ -258,8 +297,46 @@ def print_compare(ui: Ui, summary: dict) -> None:
             Text(r["verdict"], style={"leak": "red", "pass": "green"}.get(r["verdict"], "yellow")),
         )
     ui.human.print(table)
+    _print_recall_notes(ui, summary)
+    _print_advice(ui, summary)
+
+
+def _print_advice(ui: Ui, summary: dict) -> None:
+    """The recall rule, why some variants are not advised, the search's front, the advice."""
+    rule = summary["recall_rule"]
+    ui.human.print(
+        Text(f"advised only with {rule_text(rule)}" if rule["measured"] else rule_text(rule))
+    )
+    for r in summary["variants"][1:]:
+        if r["excluded"]:
+            ui.human.print(Text(f"✗ {_safe(r['label'])}: {_safe(r['excluded'])}", style="dim"))
+    if summary.get("search"):
+        _print_front(ui, summary)
     if summary.get("next_step"):
-        ui.human.print(Text(f"next: {summary['next_step']}"))
+        ui.human.print(Text(f"next: {_safe(summary['next_step'])}"))
+    if summary.get("recommendation"):
+        ui.human.print(Text(f"advice rests on: {_safe(strength_text(summary['recommendation']))}"))
+
+
+def _print_front(ui: Ui, summary: dict) -> None:
+    """The search's Pareto front and what the search cost."""
+    table = Table(title="front of leak against recall and bytes (search)")
+    for col in ("variant", "mean leak", "recall", "MB", "found"):
+        table.add_column(col, justify="left" if col in ("variant", "found") else "right")
+    front = [r for r in summary["variants"] if r["front"]]
+    for r in sorted(front, key=lambda r: -(kept_recall(r) or 0)):
+        size = release_bytes(r)
+        origin = (r.get("search") or {}).get("origin", "")
+        found = f"round {r['search']['round']}" if origin == "search" else origin
+        table.add_row(
+            Text(_safe(r["label"]) + (" ★" if r["label"] == summary.get("recommended") else "")),
+            _metric(r["aggregate"]["mean"].get("leak")),
+            _recall_cell(r),
+            "–" if size is None else f"{size / 1e6:.2f}",
+            found,
+        )
+    ui.human.print(table)
+    ui.human.print(Text(search_cost_text(summary["search"])))
 
 
 def _signed(value: float | None) -> str:
