@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -32,6 +32,18 @@ from .sfmmap import SfmMap
 from .viewpoints import View
 
 THUMB = 192
+
+
+@dataclass(frozen=True)
+class ViewPhoto:
+    """A view's photo as every variant scores against it."""
+
+    image: np.ndarray | None
+    target: Target | None
+    note: str | None  # why it cannot be scored, and what the database check said
+    seconds: float
+
+
 _ERROR_SCALE = 0.5  # absolute RGB error mapped to the top of the error colormap
 _OCCLUDED = np.array([255, 0, 255], np.uint8)  # magenta: dropped as occluded
 
@@ -195,6 +207,17 @@ def points_thumb(fm: FeatureMap, keep: np.ndarray, size: int) -> np.ndarray:
 # ---------------------------------------------------------------- many cameras, many variants
 
 
+def view_photo(plan: ScanPlan, view: View) -> ViewPhoto:
+    """The view's photo read once for every variant: image, statistics, note, seconds."""
+    photo, note, photo_s = load_view_photo(view, plan.size)
+    if view.image_id is not None and getattr(plan.sfm, "keypoint_checks", None):
+        # A database refused or rescaled for this image says so beside the camera's scores.
+        checked = camera_note(plan.sfm.keypoint_checks, view.image_id)
+        note = "; ".join(n for n in (note, checked) if n) or None
+    target = None if photo is None else Target.of(photo)  # once per view, not per variant
+    return ViewPhoto(photo, target, note, photo_s)
+
+
 def scan_one_view(
     plan: ScanPlan,
     view: View,
@@ -202,32 +225,37 @@ def scan_one_view(
     progress: Callable[[str], None] | None = None,
 ) -> list[CameraResult]:
     """Every variant's result at one view (the photo read once, reconstructions shared)."""
-    photo, note, photo_s = load_view_photo(view, plan.size)
-    if view.image_id is not None and getattr(plan.sfm, "keypoint_checks", None):
-        # A database refused or rescaled for this image says so beside the camera's scores.
-        checked = camera_note(plan.sfm.keypoint_checks, view.image_id)
-        note = "; ".join(n for n in (note, checked) if n) or None
-    target = None if photo is None else Target.of(photo)  # once per view, not per variant
+    photo = view_photo(plan, view)
     memo: Memo = {}  # variants holding the same points share their reconstructions
-    out = []
-    for variant in plan.variants:
-        ctx = ViewContext(
-            variant.sfm, view, plan.size, target, variant.colour, memo, variant.content
-        )
-        ctx.main = variant.attack
-        result = run_attacks(ctx, variant.attacks, note, thumb, progress)
-        if photo_s:
-            result.timings["photo_s"] = photo_s
-        if plan.gallery is not None and result.scores is not None and view.image_id is not None:
-            start = time.perf_counter()
-            embedding = plan.gallery.net.embed([result.image])[0]
-            result.reid = identify(plan.gallery, plan.sfm, view.image_id, embedding)
-            result.timings["reid_s"] = time.perf_counter() - start
-        if plan.full_size:  # the report links each thumbnail to these (written, then dropped)
-            result.full = _full_size(result, photo, variant.colour)
-        result.image = None  # 200 cameras of full-size images need not stay in memory
-        out.append(result)
-    return out
+    return [scan_variant(plan, v, view, photo, memo, thumb, progress) for v in plan.variants]
+
+
+def scan_variant(
+    plan: ScanPlan,
+    variant,
+    view: View,
+    photo: ViewPhoto,
+    memo: Memo,
+    thumb: int = THUMB,
+    progress: Callable[[str], None] | None = None,
+) -> CameraResult:
+    """One variant at one view: its attacks (sharing `memo`), then re-identification."""
+    ctx = ViewContext(
+        variant.sfm, view, plan.size, photo.target, variant.colour, memo, variant.content
+    )
+    ctx.main = variant.attack
+    result = run_attacks(ctx, variant.attacks, photo.note, thumb, progress)
+    if photo.seconds:
+        result.timings["photo_s"] = photo.seconds
+    if plan.gallery is not None and result.scores is not None and view.image_id is not None:
+        start = time.perf_counter()
+        embedding = plan.gallery.net.embed([result.image])[0]
+        result.reid = identify(plan.gallery, plan.sfm, view.image_id, embedding)
+        result.timings["reid_s"] = time.perf_counter() - start
+    if plan.full_size:  # the report links each thumbnail to these (written, then dropped)
+        result.full = _full_size(result, photo.image, variant.colour)
+    result.image = None  # 200 cameras of full-size images need not stay in memory
+    return result
 
 
 def _full_size(

@@ -33,14 +33,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .attack import ViewContext
 from .cascade import SessionCache
 from .plan import ScanOptions, ScanPlan, Variant, open_decoder, variant
-from .reidentify import identify
 from .report import RECALL_AT, ReportFolder, exclusion, recall_rule, write_thumbs
 from .results import CameraResult
-from .scan import THUMB, load_view_photo, run_attacks
-from .scores import Target
+from .scan import THUMB, scan_variant, view_photo
 from .sfmmap import SfmMap
 from .strip import COLOR, KEYPOINTS, SIFT, UNMATCHED, Strip, StripSpec, Subsample, release_size
 
@@ -232,8 +229,7 @@ class Searcher:
         has_keypoints = plan.sfm.keypoints is not None
         self.decoder = open_decoder(options) if options.release and has_keypoints else None
         self.memos = [CountingMemo() for _ in plan.views]
-        self.photos = [load_view_photo(v, plan.size) for v in plan.views]
-        self.targets = [None if p is None else Target.of(p) for p, _, _ in self.photos]
+        self.photos = [view_photo(plan, v) for v in plan.views]
         self.scored: list[Scored] = []
         self.localised: dict[bytes, dict] = {}  # points_key -> utility block
         self.notes: list[str] = []
@@ -291,20 +287,8 @@ class Searcher:
 
     def _view(self, k: int, v: Variant, progress=None) -> CameraResult:
         """One variant at one view, as `scan.scan_one_view` does, with the search's memo."""
-        view, (_, note, photo_s), memo = self.plan.views[k], self.photos[k], self.memos[k]
-        ctx = ViewContext(v.sfm, view, self.plan.size, self.targets[k], v.colour, memo, v.content)
-        ctx.main = v.attack
-        result = run_attacks(ctx, v.attacks, note, THUMB, progress)
-        if photo_s:
-            result.timings["photo_s"] = photo_s
-        gallery = self.plan.gallery
-        if gallery is not None and result.scores is not None and view.image_id is not None:
-            start = time.perf_counter()
-            embedding = gallery.net.embed([result.image])[0]
-            result.reid = identify(gallery, self.plan.sfm, view.image_id, embedding)
-            result.timings["reid_s"] = time.perf_counter() - start
-        result.image = None
-        return result
+        view = self.plan.views[k]
+        return scan_variant(self.plan, v, view, self.photos[k], self.memos[k], THUMB, progress)
 
     def run(self, budget: Budget, require_recall: float | None) -> Found:
         """Round 0 (the plan's variants), then the beam search until the budget is spent."""

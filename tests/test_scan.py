@@ -443,11 +443,13 @@ def test_compare_variants_same_cameras(project, tmp_path):
         leak = v["aggregate"]["mean"]["leak"] - base["aggregate"]["mean"]["leak"]
         assert v["delta"]["leak"] == pytest.approx(leak)
         assert v["leakage_removed"] == pytest.approx(-leak) and v["leakage_removed"] >= 0
-    removed = [
-        next(v for v in summary["variants"] if v["label"] == label)["leakage_removed"]
-        for label in summary["ranking"]
-    ]
-    assert removed == sorted(removed, reverse=True) and len(removed) == 3
+    ranked = [next(v for v in summary["variants"] if v["label"] == n) for n in summary["ranking"]]
+    # Variants that keep the map working come first; within each group, most leak removed.
+    useful = [v["excluded"] is None for v in ranked]
+    assert useful == sorted(useful, reverse=True) and len(ranked) == 3
+    for group in (True, False):
+        removed = [v["leakage_removed"] for v, u in zip(ranked, useful, strict=True) if u == group]
+        assert removed == sorted(removed, reverse=True)
     assert [v["rank"] for v in summary["variants"][1:]] == [
         summary["ranking"].index(v["label"]) + 1 for v in summary["variants"][1:]
     ]
