@@ -50,6 +50,7 @@ class ScanOptions:
     frame: str = "full"  # "full": the whole image; "centre": the paper's central square
     reid: bool = True  # rank each reconstruction's photo among the map's photos
     time_budget: float | None = None  # seconds: scan cameras in spread order until it is spent
+    full_size: bool = False  # keep each camera's images at full size for the report's links
     cameras: frozenset[str] | None = None  # only these registered cameras (a baseline's + new)
 
 
@@ -104,6 +105,7 @@ class ScanPlan:
     gallery: Gallery | None = None  # the map's photos embedded, for re-identification
     time_budget: float | None = None  # seconds for the camera scans
     settings: dict = field(default_factory=dict)  # what decides the numbers (summary.json)
+    full_size: bool = False  # results keep full-size images until the report writes them
 
 
 def _attack(target: SfmMap, attrs, options: ScanOptions, cache: SessionCache) -> CascadeAttack:
@@ -228,4 +230,5 @@ def build_plan(
         gallery,
         options.time_budget,
         settings(sfm, options),
+        full_size=options.full_size,
     )

@@ -30,6 +30,8 @@ class CameraResult:
     leak: Leak | None = None
     reid: dict | None = None  # rank of the true photo among the map's photos
     image: np.ndarray | None = None  # the reported reconstruction, until it is re-identified
+    # Full-size RGB u8 images (recon, photo, reference) when the plan asks, until written.
+    full: dict[str, np.ndarray] = field(default_factory=dict)
 
     def metrics(self) -> dict[str, float] | None:
         """The values the gate reads at this camera (None when unscored)."""
