@@ -25,11 +25,12 @@ from .executor import run_views
 from .files import atomic_write
 from .markdown import markdown_summary
 from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
-from .report import ReportFolder, summarise, write_report, write_thumbs
+from .report import ReportFolder, write_report, write_thumbs
 from .results import CameraResult
 from .sfmmap import SfmMap, load_map
 from .source import MapSource, open_source
 from .strip import StripSpec, release_size
+from .summary import summarise
 from .utility import variant_utilities
 
 

@@ -195,9 +195,7 @@ class Verdict:
         return {"pass": 0, "leak": 1}.get(self.status, 2)
 
 
-def judge(
-    agg: Aggregate, thresholds: tuple[Threshold, ...], delta: dict | None = None
-) -> Verdict:
+def judge(agg: Aggregate, thresholds: tuple[Threshold, ...], delta: dict | None = None) -> Verdict:
     """The verdict of the gate on these aggregates (and the change since a baseline)."""
     if agg.scored == 0:
         return Verdict("unscored")

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import click
 
+from .advice import cost_text, rule_text
 from .api import Audit, OptionError, Request, Utility, audit, search_audit, variant_specs
 from .attack import VISIB_THRESHOLD, VISIBILITY_MODES
 from .gate import DEFAULT_FAIL_ON
 from .metrics import names
 from .plan import Gate, ScanOptions
-from .report import cost_text, rule_text
 from .search import DEFAULT_BUDGET, Budget
 from .strip import StripSpec, check_keep
 from .terminal import Ui, print_compare, print_scan

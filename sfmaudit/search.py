@@ -33,9 +33,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from .advice import RECALL_AT, exclusion, recall_rule
 from .cascade import SessionCache
 from .plan import ScanOptions, ScanPlan, Variant, open_decoder, variant
-from .report import RECALL_AT, ReportFolder, exclusion, recall_rule, write_thumbs
+from .report import ReportFolder, write_thumbs
 from .results import CameraResult
 from .scan import THUMB, scan_variant, view_photo
 from .sfmmap import SfmMap

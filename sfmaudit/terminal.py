@@ -25,9 +25,9 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from .advice import kept_recall, release_bytes, rule_text, search_cost_text, strength_text
 from .metrics import IMAGE, of_kind
 from .plan import Variant
-from .report import kept_recall, release_bytes, rule_text, search_cost_text, strength_text
 from .utility import FAILURES
 
 

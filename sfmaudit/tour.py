@@ -737,7 +737,7 @@ def report_tour(folder: Path, plan: ScanPlan, *, jobs: int = 1, bar: FrameBar = 
 
 def leak_chart(record: dict, thresholds: tuple = ()) -> dict:
     """The leak at each scored frame, one series per variant, as report.py plots cameras."""
-    from .report import camera_plot
+    from .plots import camera_plot
 
     frames = record["frames"]
     labels = [f["camera"] or f"frame {f['index']}" for f in frames]

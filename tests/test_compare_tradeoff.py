@@ -6,7 +6,7 @@ import pytest
 from conftest import EXAMPLE, run_summary
 from test_search import assert_no_overlap, chart_labels
 
-from sfmaudit.report import kept_recall, release_bytes
+from sfmaudit.advice import kept_recall, release_bytes
 
 pytestmark = pytest.mark.skipif(not EXAMPLE.is_dir(), reason="examples/room not generated")
 

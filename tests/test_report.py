@@ -15,10 +15,12 @@ import pycolmap
 import pytest
 from conftest import EXAMPLE, make_map, run_cli, tree_hash
 
-from sfmaudit import report
+from sfmaudit import summary
 from sfmaudit.errors import InputError
 from sfmaudit.gate import parse_gate
-from sfmaudit.report import ReportFolder, camera_plot, check_output, junit_xml
+from sfmaudit.junit import junit_xml
+from sfmaudit.plots import camera_plot
+from sfmaudit.report import ReportFolder, check_output
 
 HOSTILE = 'x"><script>alert(1)</script><img src=q onerror=alert(2)>&amp;\x1b[31m.png'
 VOID = {
@@ -348,5 +350,5 @@ def test_junit_survives_characters_xml_cannot_hold():
 
 
 def test_versions_name_the_libraries():
-    v = report.versions()
+    v = summary.versions()
     assert {"sfmaudit", "python", "onnxruntime", "pycolmap", "numpy", "opencv"} <= set(v)

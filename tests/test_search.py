@@ -20,18 +20,16 @@ from conftest import EXAMPLE, REPO, load, make_map, run_cli, run_summary
 from jsonschema.validators import validator_for
 
 from sfmaudit import api
-from sfmaudit.report import (
+from sfmaudit.advice import (
     attack_strength,
     failure_reason,
     kept_recall,
-    place_labels,
     rank_variants,
     recall_rule,
     release_bytes,
-    text_box,
-    tradeoff_plot,
     weaker_attack,
 )
+from sfmaudit.plots import place_labels, text_box, tradeoff_plot
 from sfmaudit.search import Budget, extend, search_steps, space
 from sfmaudit.strip import COLOR, KEYPOINTS, SIFT, UNMATCHED, StripSpec, Subsample
 
