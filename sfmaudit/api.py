@@ -182,8 +182,17 @@ def compare(
     """`sfmaudit compare`: one variant per item of `strips` (a comma list strips together)
     and per fraction of `keeps`, beside the map as it is."""
     opts = _options(options, jobs)
-    specs = variant_specs(strips, keeps, opts.seed)
-    request = Request(
+    request = _compare_request(
+        map, out, variant_specs(strips, keeps, opts.seed), opts, fail_on, database, images
+    )
+    util = Utility(queries, scale) if utility else None
+    request = replace(request, jobs=jobs, ray=ray, utility=util, require_recall=require_recall)
+    return audit(request, reporter).summary
+
+
+def _compare_request(map, out, specs, opts, fail_on, database, images) -> Request:
+    """A compare of `specs` beside the map as it is."""
+    return Request(
         map,
         (None, *specs),
         opts,
@@ -192,12 +201,7 @@ def compare(
         out=_path(out),
         database=_path(database),
         images=_path(images),
-        jobs=jobs,
-        ray=ray,
-        utility=Utility(queries, scale) if utility else None,
-        require_recall=require_recall,
     )
-    return audit(request, reporter).summary
 
 
 def variant_specs(items: Sequence[str], keeps: Sequence[float], seed: int) -> list[StripSpec]:
@@ -411,18 +415,8 @@ def search(
 
     opts = _options(options, 1)
     specs = variant_specs(strips, keeps, opts.seed) if strips or keeps else []
-    request = Request(
-        map,
-        (None, *specs),
-        opts,
-        Gate.parse(tuple(fail_on)),
-        compare=True,
-        out=_path(out),
-        database=_path(database),
-        images=_path(images),
-        utility=Utility(queries, scale),
-        require_recall=require_recall,
-    )
+    request = _compare_request(map, out, specs, opts, fail_on, database, images)
+    request = replace(request, utility=Utility(queries, scale), require_recall=require_recall)
     return search_audit(request, Budget.parse(budget or DEFAULT_BUDGET), reporter).summary
 
 
