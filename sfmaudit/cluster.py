@@ -106,8 +106,11 @@ def _shipped_keypoints(plan: ScanPlan) -> ArrayKeypoints | None:
 
 def make_payload(plan: ScanPlan, options: ScanOptions) -> Payload:
     """The plan as plain values a worker can rebuild it from."""
+    # Keypoint positions travel only for the scanned cameras: the paper-setting patches read
+    # their observations (geometry.py), and no other image's are needed.
+    scanned = {v.image_id for v in plan.views if v.image_id is not None}
     images = {
-        i: replace(im, points2D_xy=None, points2D_point3D_ids=None)
+        i: im if i in scanned else replace(im, points2D_xy=None, points2D_point3D_ids=None)
         for i, im in plan.sfm.images.items()
     }
     gallery = plan.gallery
