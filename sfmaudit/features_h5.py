@@ -15,7 +15,6 @@ h5py is the `hloc` extra; features.py imports this module, so h5py is imported o
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
@@ -25,6 +24,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from .errors import InputError
+from .image_features import WholeImageDescriptors
 
 if TYPE_CHECKING:
     from .features import SiftSettings
@@ -80,7 +80,7 @@ def to_colmap(desc: np.ndarray, form: str) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class HlocFeatures:
+class HlocFeatures(WholeImageDescriptors):
     """hloc's features.h5, opened read-only for each read (never written)."""
 
     path: Path
@@ -205,23 +205,13 @@ class HlocFeatures:
                     counts[store_id] = int(f[self._groups[store_id]]["keypoints"].shape[0])
         return counts
 
-    def iter_descriptors(self, ids: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
-        """(store id, uint8 descriptors) of each of `ids` that has SIFT."""
-        for store_id in ids:
-            desc = self._sift(store_id)
-            if desc is not None:
-                yield store_id, desc
+    def image_descriptors(self, store_id: int) -> np.ndarray | None:
+        """An image's COLMAP uint8 SIFT (None for another kind)."""
+        return self._sift(store_id)
 
-    def element_descriptors(self, ids: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-        """uint8 descriptors of (store id, keypoint index) pairs, one image read at a time."""
-        out = np.zeros((len(ids), 128), np.uint8)
-        for store_id in np.unique(ids).tolist():
-            rows = np.flatnonzero(ids == store_id)
-            desc = self._sift(store_id)
-            if desc is None or keypoints[rows].max() >= len(desc):
-                raise InputError(self.path, f"{self._groups[store_id]}: too few descriptors")
-            out[rows] = desc[keypoints[rows]]
-        return out
+    def too_few(self, store_id: int) -> InputError:
+        """The error for an image with fewer descriptors than the tracks use."""
+        return InputError(self.path, f"{self._groups[store_id]}: too few descriptors")
 
     def keypoint_counts(self) -> dict[int, int]:
         """Store id -> keypoints stored."""

@@ -24,7 +24,6 @@ import re
 import zipfile
 import zlib
 from collections import Counter
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -36,6 +35,7 @@ import pycolmap
 from .colmap_io import ImageArrays, PointArrays
 from .errors import InputError
 from .files import atomic_write
+from .image_features import WholeImageDescriptors
 
 if TYPE_CHECKING:
     from .features import SiftSettings
@@ -523,7 +523,7 @@ def _feature_type(project: Path) -> str:
 
 
 @dataclass(frozen=True)
-class OpenSfmFeatures:
+class OpenSfmFeatures(WholeImageDescriptors):
     """An OpenSfM project's features/ folder: one .features.npz per image, read on demand.
 
     Store ids: 8 * (k + 1) for the k-th shot with a features file, plus 1 to 4 for the
@@ -597,23 +597,13 @@ class OpenSfmFeatures:
                 counts[store_id] = len(desc)
         return counts
 
-    def iter_descriptors(self, ids: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
-        """(store id, uint8 descriptors) of each of `ids` that has them."""
-        for store_id in ids:
-            desc = self._descriptors(store_id)
-            if desc is not None:
-                yield store_id, desc
+    def image_descriptors(self, store_id: int) -> np.ndarray | None:
+        """A shot's SIFT-like descriptors, converted (None for a type the attacks cannot read)."""
+        return self._descriptors(store_id)
 
-    def element_descriptors(self, ids: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-        """uint8 descriptors of (store id, feature index) pairs, one file read per image."""
-        out = np.zeros((len(ids), 128), np.uint8)
-        for store_id in np.unique(ids).tolist():
-            rows = np.flatnonzero(ids == store_id)
-            desc = self._descriptors(store_id)
-            if desc is None or (len(rows) and keypoints[rows].max() >= len(desc)):
-                raise InputError(self._file(store_id), "fewer descriptors than the tracks use")
-            out[rows] = desc[keypoints[rows]]
-        return out
+    def too_few(self, store_id: int) -> InputError:
+        """The error for a shot with fewer descriptors than the tracks use."""
+        return InputError(self._file(store_id), "fewer descriptors than the tracks use")
 
     def keypoint_counts(self) -> dict[int, int]:
         """Store id -> number of features (the shots' files only)."""
