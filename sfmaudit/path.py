@@ -17,7 +17,14 @@ import numpy as np
 
 from .errors import InputError
 from .sfmmap import MapImage, SfmMap
-from .viewpoints import View, _main_camera, camera_centres, dense_targets, look_at
+from .viewpoints import (
+    View,
+    _main_camera,
+    camera_centres,
+    dense_targets,
+    look_at,
+    registered_view,
+)
 
 PATHS = ("cameras", "orbit")
 BETWEEN = 4  # frames per step from one keyframe to the next (three of them virtual)
@@ -180,7 +187,7 @@ def _interpolate(
     for j in range(frames):
         if j in keyed or u is None:
             im = chosen[keyed.get(j, 0)]
-            views.append(_registered(sfm, im, j, frame))
+            views.append(registered_view(sfm, im, j, frame))
             continue
         near = chosen[int(round(u[j]))]
         rotation = rotations([u[j]]).as_matrix()[0]
@@ -198,22 +205,6 @@ def _interpolate(
             )
         )
     return views
-
-
-def _registered(sfm: SfmMap, im: MapImage, index: int, frame: str) -> View:
-    """The view of a registered camera, its photo attached when the map has one."""
-    photo = sfm.photo_path(im)
-    return View(
-        index,
-        im.name,
-        "registered",
-        sfm.cameras[im.camera_id],
-        im.cam_from_world,
-        im.image_id,
-        photo,
-        None if photo else "no photo",
-        frame,
-    )
 
 
 # ---------------------------------------------------------------- orbit

@@ -214,6 +214,22 @@ def virtual_views(
     return views
 
 
+def registered_view(sfm: SfmMap, im, index: int, frame: str) -> View:
+    """The view of a registered camera, its photo attached when the map has one."""
+    photo = sfm.photo_path(im)
+    return View(
+        index,
+        im.name,
+        "registered",
+        sfm.cameras[im.camera_id],
+        im.cam_from_world,
+        im.image_id,
+        photo,
+        None if photo else "no photo",
+        frame,
+    )
+
+
 def plan_views(
     sfm: SfmMap,
     max_cameras: int | None,
@@ -253,20 +269,7 @@ def plan_views(
     unposed = len(images) - sum(im.cam_from_world is not None for im in images)
     views = []
     for im in posed:
-        photo = sfm.photo_path(im)
-        views.append(
-            View(
-                len(views),
-                im.name,
-                "registered",
-                sfm.cameras[im.camera_id],
-                im.cam_from_world,
-                im.image_id,
-                photo,
-                None if photo else "no photo",
-                frame,
-            )
-        )
+        views.append(registered_view(sfm, im, len(views), frame))
     for im in broken:
         camera = sfm.cameras.get(im.camera_id) or _main_camera(sfm, size)
         views.append(
