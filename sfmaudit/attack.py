@@ -26,6 +26,7 @@ from .cascade import Cascade, Manifest, SessionCache, load_cascade, variant_key
 from .errors import InputError
 from .interpolate import interpolate_colours
 from .keypoints import CameraKeypoints
+from .leak import GREY  # the flat guess of an attacker who knows nothing of the appearance
 from .render import Crop, FeatureMap, render
 from .scores import Scores, Target, score
 from .sfmmap import SfmMap
@@ -34,7 +35,6 @@ from .visibility import visib_sparse
 
 VISIB_THRESHOLD = 0.5  # VisibNet probability below which a point is dropped (scan's default)
 VISIBILITY_MODES = ("net", "sparse", "none")
-GREY = 0.5  # the flat guess of an attacker who knows nothing of the scene's appearance
 
 Memo = dict[tuple, tuple[np.ndarray, Scores]]  # (content, attack key) -> image, scores at a view
 

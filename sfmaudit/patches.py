@@ -21,12 +21,12 @@ import numpy as np
 
 from .errors import InputError
 from .keypoints import PATCH, SUPPORT, CameraKeypoints, paste_pyramid, to_window
+from .leak import GREY  # the base where no cascade or colour is there to paste on
 from .models import file_and_sha, manifest_object, verified_session
 from .render import Crop
 
 DECODER_KEY = "decoder"
 BATCH = 8192
-GREY = 0.5  # the base where no cascade or colour is there to paste on
 PRIOR = 0.5  # weight of the base image, in units of one patch centre's weight (bench/decoder.py)
 
 
