@@ -39,7 +39,7 @@ import render as render_bench  # noqa: E402  (bench/render.py)
 OUT = REPO / "bench" / "out" / "scale"
 RESULTS = REPO / "bench" / "results" / "scale"
 EXTRA_KEYPOINTS = 0.25  # untriangulated keypoints per observed one, as a real database holds
-FORMAT = 2  # bump when the written maps change, so the cache is rebuilt
+FORMAT = 3  # bump when the written maps change, so the cache is rebuilt
 
 # Runs the child and prints its wall time and peak RSS (RUSAGE_CHILDREN covers only this child),
 # and its peak anonymous memory, sampled every 5 ms: RSS also counts pages of files the child
@@ -102,8 +102,11 @@ def keypoint_ranks(scene: render_bench.Scene) -> tuple[np.ndarray, np.ndarray]:
     return rank, counts
 
 
-def write_model(folder: Path, scene: render_bench.Scene, rank: np.ndarray, counts: np.ndarray):
-    """cameras.bin, images.bin and points3D.bin, byte for byte as COLMAP writes them."""
+def write_model(
+    folder: Path, scene: render_bench.Scene, rank: np.ndarray, counts: np.ndarray
+) -> list[np.ndarray]:
+    """cameras.bin, images.bin and points3D.bin, byte for byte as COLMAP writes them; returns
+    each image's keypoint positions (observed ones first), for the database."""
     folder.mkdir(parents=True, exist_ok=True)
     cam = scene.camera
     head = np.array([1], "<u8").tobytes() + np.array([1, 1], "<i4").tobytes()
@@ -115,7 +118,7 @@ def write_model(folder: Path, scene: render_bench.Scene, rank: np.ndarray, count
     by_image = np.lexsort((point, scene.obs_image))
     quats = quaternions(scene.poses[:, :, :3])
     kp_dtype = np.dtype([("xy", "<f8", 2), ("id", "<i8")])
-    parts, start = [np.array([len(scene.poses)], "<u8").tobytes()], 0
+    parts, start, positions = [np.array([len(scene.poses)], "<u8").tobytes()], 0, []
     for i in range(len(scene.poses)):
         mine = by_image[start : start + counts[i]]
         start += counts[i]
@@ -125,6 +128,7 @@ def write_model(folder: Path, scene: render_bench.Scene, rank: np.ndarray, count
         kps["id"][: counts[i]] = point[mine] + 1
         kps["xy"][counts[i] :] = rng.uniform(0, 1, (extra, 2)) * [cam.width, cam.height]
         kps["id"][counts[i] :] = -1
+        positions.append(kps["xy"].astype(np.float32))
         parts += [
             np.array([i + 1], "<i4").tobytes(),
             np.concatenate([quats[i], scene.poses[i, :, 3]]).astype("<f8").tobytes(),
@@ -159,10 +163,14 @@ def write_model(folder: Path, scene: render_bench.Scene, rank: np.ndarray, count
         assert ids[0] + len(ids) - 1 == ids[-1], "points must be in blocks of one track length"
         parts.append(block.tobytes())
     (folder / "points3D.bin").write_bytes(b"".join(parts))
+    return positions
 
 
-def write_database(path: Path, scene: render_bench.Scene, counts: np.ndarray, seed: int) -> None:
-    """A COLMAP 4.x database (schema copied from the bundled example) with keypoints, SIFT."""
+def write_database(
+    path: Path, scene: render_bench.Scene, positions: list[np.ndarray], seed: int
+) -> None:
+    """A COLMAP 4.x database (schema copied from the bundled example): every image's keypoints
+    at the model's positions with affine shapes (so the release setting runs), and SIFT."""
     example = REPO / "examples" / "room" / "database.db"
     src = sqlite3.connect(f"file:{example}?mode=ro&immutable=1", uri=True)
     schema = [r[0] for r in src.execute("SELECT sql FROM sqlite_master WHERE sql IS NOT NULL")]
@@ -178,11 +186,14 @@ def write_database(path: Path, scene: render_bench.Scene, counts: np.ndarray, se
         (cam.width, cam.height, np.asarray(cam.params, "<f8").tobytes()),
     )
     for i in range(len(scene.poses)):
-        rows = int(counts[i]) + int(counts[i] * EXTRA_KEYPOINTS)
+        rows = len(positions[i])
         rng = np.random.default_rng([seed, i])
         conn.execute("INSERT INTO images VALUES (?, ?, 1)", (i + 1, f"survey_{i + 1:04d}.jpg"))
-        xy = rng.uniform(0, 1, (rows, 2)).astype(np.float32) * [cam.width, cam.height]
-        conn.execute("INSERT INTO keypoints VALUES (?, ?, 2, ?)", (i + 1, rows, xy.tobytes()))
+        angle, scale = rng.uniform(-np.pi, np.pi, rows), 2 ** rng.uniform(1, 3, rows)
+        c, s = np.cos(angle) * scale, np.sin(angle) * scale
+        shapes = np.stack([positions[i][:, 0], positions[i][:, 1], c, -s, s, c], 1)
+        blob = shapes.astype(np.float32).tobytes()
+        conn.execute("INSERT INTO keypoints VALUES (?, ?, 6, ?)", (i + 1, rows, blob))
         sift = rng.integers(0, 256, (rows, 128), dtype=np.uint8)
         conn.execute("INSERT INTO descriptors VALUES (?, 0, ?, 128, ?)", (i + 1, rows, sift.data))
     conn.commit()
@@ -199,8 +210,8 @@ def build(points: int, cameras: int, seed: int = 0) -> Path:
     start = time.perf_counter()
     scene = render_bench.survey_scene(points, cameras, seed)
     rank, counts = keypoint_ranks(scene)
-    write_model(root / "sparse" / "0", scene, rank, counts)
-    write_database(root / "database.db", scene, counts, seed)
+    positions = write_model(root / "sparse" / "0", scene, rank, counts)
+    write_database(root / "database.db", scene, positions, seed)
     photos = root / "images"
     photos.mkdir(exist_ok=True)
     grey = np.full((48, 64, 3), 128, np.uint8)

@@ -402,6 +402,13 @@ def _composite(ctx: PlanContext) -> list[Attack]:
     return composite_attacks(ctx)
 
 
+def _patch_refine(ctx: PlanContext) -> list[Attack]:
+    """The patch RefineNet over each patch attack that pastes on a cascade."""
+    from .patch_refine import patch_refine_attacks
+
+    return [] if ctx.patches is not None else patch_refine_attacks(ctx)
+
+
 def _references(ctx: PlanContext) -> list[Attack]:
     """The flat no-information references."""
     return [FlatReference("grey"), FlatReference("mean colour")]
@@ -415,6 +422,7 @@ ATTACKS: dict[str, Callable[[PlanContext], list[Attack]]] = {
     "patches": _patches,
     "geometry": _geometry,
     "composite": _composite,
+    "patch_refine": _patch_refine,
     "references": _references,
 }
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import tempfile
 import time
 from collections.abc import Iterator
@@ -266,9 +267,17 @@ def _existing_model(scene_dir: Path) -> Path | None:
 
 
 def build_scene(
-    scene_dir: Path, cache_dir: Path, opts: BuildOptions, force: bool = False
+    scene_dir: Path,
+    cache_dir: Path,
+    opts: BuildOptions,
+    force: bool = False,
+    keep_project: bool = False,
 ) -> BuildResult:
-    """Build `<scene>/images/` into `cache_dir/<scene>/`, or skip it if built from these inputs."""
+    """Build `<scene>/images/` into `cache_dir/<scene>/`, or skip it if built from these inputs.
+
+    `keep_project` also keeps the SfM's database and model as `cache_dir/<scene>/project/`
+    (`database.db`, `sparse/0`), a COLMAP project that `sfmaudit scan --images` reads.
+    """
     out = cache_dir / scene_dir.name
     images_dir = scene_dir / "images"
     digest = fingerprint(scene_dir, opts)
@@ -284,6 +293,8 @@ def build_scene(
         with tempfile.TemporaryDirectory(prefix=f".{scene_dir.name}-", dir=cache_dir) as work:
             model, database = run_sfm(images_dir, Path(work), opts)
             meta = write_cache(model, database, images_dir, out)
+            if keep_project:
+                _keep_project(model, database, out / "project")
         how = "sfm"
     meta |= {
         "seconds": time.perf_counter() - start,
@@ -293,6 +304,15 @@ def build_scene(
     }
     _finish(out, meta)
     return _result(scene_dir.name, meta, False)
+
+
+def _keep_project(model: Path, database: Path, dest: Path) -> None:
+    """Move the SfM's best model and its database to `dest` as a COLMAP project."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    (dest / "sparse").mkdir(parents=True)
+    shutil.move(str(model), dest / "sparse" / "0")
+    shutil.move(str(database), dest / "database.db")
 
 
 def _result(name: str, meta: dict, skipped: bool) -> BuildResult:

@@ -79,6 +79,11 @@ def train() -> None:
     is_flag=True,
     help="Run SfM even where the folder has sparse/0 and database.db.",
 )
+@click.option(
+    "--keep-project",
+    is_flag=True,
+    help="Keep each scene's database and model as CACHE_DIR/<scene>/project/ (for scans).",
+)
 @click.option("--verbose", is_flag=True, help="Show COLMAP's log.")
 def build(
     data_dir,
@@ -92,6 +97,7 @@ def build(
     seed,
     force,
     no_reuse_model,
+    keep_project,
     verbose,
 ):
     """Run SfM on every DATA_DIR/<scene>/images/ and cache what training needs in CACHE_DIR."""
@@ -115,7 +121,7 @@ def build(
         for scene in scene_dirs(data_dir):
             try:
                 with console.status(f"building {scene.name}"):
-                    r = build_scene(scene, cache_dir, opts, force)
+                    r = build_scene(scene, cache_dir, opts, force, keep_project)
             except InputError as e:
                 failed.append(scene.name)
                 console.print(f"[red]{scene.name}: failed[/] ({e})")
@@ -369,6 +375,30 @@ def keypoints(cache_dir: Path, folders, max_features: int, per_photo: int, seed:
 
 
 @train.command()
+@click.argument("cache_dir", type=DIR)
+@click.argument("out_dir", type=DIR)
+@click.option("--scenes", default=None, help="Comma-separated scenes (default: every project).")
+@click.option("--size", default=256, show_default=True, help="Short side of each camera's arrays.")
+@click.option("--seed", default=0, show_default=True)
+def patchdata(cache_dir: Path, out_dir: Path, scenes: str | None, size: int, seed: int) -> None:
+    """The patch RefineNet's inputs at every camera of the scenes built with --keep-project."""
+    import json
+
+    from .patchdata import write_scene
+
+    names = _names(scenes) or tuple(
+        sorted(p.parent.name for p in cache_dir.glob("*/project/database.db"))
+    )
+    for name in names:
+        project, meta = cache_dir / name / "project", cache_dir / name / "scene.json"
+        if not (project / "database.db").is_file() or not meta.is_file():
+            raise InputError(project, "no project: run `train build --keep-project`")
+        images = Path(json.loads(meta.read_text())["images_dir"])
+        count = write_scene(project, images, out_dir / name, size, seed)
+        click.echo(f"{name}: {count} cameras")
+
+
+@train.command()
 @click.argument("run_dir", type=DIR)
 @click.option("--train", "train_sets", required=True, help="Comma-separated keypoint .npz sets.")
 @click.option("--val", "val_sets", required=True, help="Comma-separated held-out .npz sets.")
@@ -413,6 +443,49 @@ def orient(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
 
 # What the shipped head was trained on (`train keypoints` sets of ../shared/data/single).
 TRAIN_SETS_NOTE = "bsds500, imagenet_sample, sun_hays80, urban100 (single photos' SIFT)"
+
+
+@train.command(name="patch-refine")
+@click.argument("data_dir", type=DIR)
+@click.argument("run_dir", type=DIR)
+@click.option("--train", "train_scenes", required=True, help="Comma-separated scenes.")
+@click.option("--val", "val_scenes", required=True, help="Comma-separated held-out scenes.")
+@click.option("--steps", default=3000, show_default=True)
+@click.option("--batch", default=8, show_default=True)
+@click.option("--crop", default=192, show_default=True)
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--width", default=0.25, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--threads", default=2, show_default=True)
+@click.option("--eval-every", default=250, show_default=True)
+def patch_refine(data_dir: Path, run_dir: Path, train_scenes: str, val_scenes: str, **o) -> None:
+    """Train the patch RefineNet on `train patchdata` arrays (resumes from RUN_DIR/last.pt)."""
+    from .patch_refine import PatchRefineConfig, fit_patch_refine
+
+    best = fit_patch_refine(
+        data_dir,
+        list(_names(train_scenes)),
+        list(_names(val_scenes)),
+        run_dir,
+        PatchRefineConfig(**o),
+    )
+    click.echo(json.dumps(best, indent=1))
+
+
+@train.command(name="export-patch-refine")
+@click.argument("run_dir", type=DIR)
+@click.option("--out", type=DIR, default=Path("models"), show_default=True)
+@click.option("--size", default=256, show_default=True, help="Short side it runs at.")
+@click.option("--compact", type=Path, default=None, help="Also write a compact checkpoint here.")
+def export_patch_refine_cmd(run_dir: Path, out: Path, size: int, compact: Path | None) -> None:
+    """Export RUN_DIR/best.pt as models/patch_refine.onnx and record it in the manifest."""
+    from .patch_refine import compact_patch_refine, export_patch_refine
+
+    entry = export_patch_refine(run_dir, out, size)
+    if compact is not None:
+        compact_patch_refine(run_dir, compact)
+    step, diff = entry["training"]["steps"], entry["parity_max_abs_diff"]
+    click.echo(f"{entry['file']}: step {step}, parity {diff:.1e}")
 
 
 @train.command(name="export-geometry")

@@ -1,0 +1,152 @@
+"""A cascade that reads patches: the patch RefineNet over a patch attack's blend.
+
+`patches zD+G` (and `+K`) blend decoded patches over the cascade's image by a fixed rule. The
+patch RefineNet (`models/patch_refine.onnx`, trained by `sfmaudit.train.patch_refine`) sees
+the cascade image, the patches' mean and coverage, and whether colour and true shapes are
+there, and predicts the photo as a residual over that blend. It runs at its training
+resolution (short side `size`); its correction is upsampled onto the full-size blend, so the
+patches' detail at the report's size is kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+from .models import default_models_dir, file_and_sha, manifest_object, verified_session
+from .patches import PRIOR, Pasted, PatchAttack, blend
+
+PATCH_REFINE_KEY = "patch_refine"
+
+
+@dataclass(frozen=True)
+class PatchRefineEntry:
+    """The manifest's "patch_refine" object."""
+
+    path: Path
+    sha256: str
+    size: int  # short side it was trained at and runs at
+    size_multiple: int
+    meta: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def describe(self) -> dict:
+        """Facts for the report."""
+        keys = ("training", "validation", "parity_max_abs_diff")
+        facts = {"file": self.path.name, "sha256": self.sha256, "size": self.size}
+        return facts | {k: self.meta[k] for k in keys if k in self.meta}
+
+
+def load_patch_refine_entry(models_dir: Path | None = None) -> PatchRefineEntry | None:
+    """The validated "patch_refine" entry; None when the net is not installed."""
+    manifest, raw, _ = manifest_object(models_dir, PATCH_REFINE_KEY)
+    if raw is None:
+        return None
+    path, sha = file_and_sha(raw, PATCH_REFINE_KEY, manifest)
+    size, multiple = raw.get("size"), raw.get("size_multiple")
+    if not isinstance(size, int) or not isinstance(multiple, int) or size < 16 or multiple < 1:
+        raise InputError(manifest, '"patch_refine" needs integer "size" and "size_multiple"')
+    return PatchRefineEntry(path, sha, size, multiple, dict(raw))
+
+
+class PatchRefiner:
+    """The patch RefineNet in one onnxruntime session, checked against its sha256."""
+
+    def __init__(self, entry: PatchRefineEntry, threads: int = 1):
+        self.entry = entry
+        self.session = verified_session(entry.path, entry.sha256, threads, "patch refine model")
+
+    def __call__(self, base: np.ndarray, pasted: Pasted, colour: bool, true: bool) -> np.ndarray:
+        """(H, W, 3) image in [0, 1]: the blend of `pasted` over `base`, corrected by the net."""
+        full = blend(base, pasted)
+        acc, weight = pasted
+        mean = acc / np.maximum(weight, 1e-6)[..., None]
+        cover = weight / (weight + PRIOR)
+        h, w = cover.shape
+        scale = min(1.0, self.entry.size / min(h, w))
+        small = (max(1, round(w * scale)), max(1, round(h * scale)))
+        shrink = lambda a: cv2.resize(a.astype(np.float32), small, interpolation=cv2.INTER_AREA)  # noqa: E731
+        planes = [shrink(base) * 2 - 1, shrink(mean.clip(0, 1)) * 2 - 1, shrink(cover)[..., None]]
+        sh, sw = planes[-1].shape[:2]
+        planes.append(np.broadcast_to(np.float32([colour, true]), (sh, sw, 2)))
+        x = np.concatenate(planes, -1).transpose(2, 0, 1)[None]
+        m = self.entry.size_multiple
+        x = np.pad(x, ((0, 0), (0, 0), (0, -sh % m), (0, -sw % m)), mode="edge")
+        out = self.session.run(None, {"x": np.ascontiguousarray(x, np.float32)})[0]
+        net = (out[0, :, :sh, :sw].transpose(1, 2, 0) + 1) / 2
+        start = ((planes[2] * planes[1] + (1 - planes[2]) * planes[0]) + 1) / 2
+        if scale == 1.0:
+            return np.clip(net, 0, 1).astype(np.float32)
+        delta = cv2.resize((net - start).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        return np.clip(full + delta, 0, 1).astype(np.float32)
+
+
+_OPEN: dict[tuple, PatchRefiner] = {}  # one session per process
+
+
+def open_patch_refine(models_dir: Path | None, threads: int) -> PatchRefiner | None:
+    """The installed patch RefineNet, or None."""
+    entry = load_patch_refine_entry(models_dir or default_models_dir())
+    if entry is None:
+        return None
+    key = (entry.path, entry.sha256, threads)
+    if key not in _OPEN:
+        _OPEN[key] = PatchRefiner(entry, threads)
+    return _OPEN[key]
+
+
+@dataclass(frozen=True)
+class PatchRefineAttack:
+    """The patch RefineNet over `source`'s blend (its patches, its cascade base)."""
+
+    source: PatchAttack
+    net: PatchRefiner = field(compare=False, hash=False)
+    kind: str = "attack"
+    stage: str = "patch_refine_s"
+
+    @property
+    def name(self) -> str:
+        """e.g. 'cascade zD+G' (the cascade that reads the inferred-shape patches)."""
+        return "cascade " + self.source.name.split()[1]
+
+    @property
+    def family(self) -> str:
+        """Its patches' family: release patches or the paper setting's inferred ones."""
+        return self.source.family
+
+    @property
+    def setting(self) -> str:
+        """Its patches' setting."""
+        return self.source.setting
+
+    @property
+    def key(self) -> tuple:
+        """What decides its output: its patches' attack and the net."""
+        return ("patch_refine", self.source.key, self.net.entry.sha256)
+
+    def models(self) -> list[dict]:
+        """Its patches' models and the net."""
+        return [*self.source.models(), self.net.entry.describe()]
+
+    def model_files(self) -> list[Path]:
+        """Their ONNX files."""
+        return [*self.source.model_files(), self.net.entry.path]
+
+    def reconstruct(self, ctx) -> np.ndarray | None:
+        """The corrected blend, or None where the patch attack has no patches here."""
+        pasted = self.source.pasted(ctx)
+        if pasted is None:
+            return None
+        base = self.source.base_image(ctx)
+        colour, true = "C" in self.source.attrs, self.source.setting == "release"
+        return self.net(base, pasted, colour, true)
+
+
+def patch_refine_attacks(ctx) -> list:
+    """The net over each planned patch attack that pastes on a cascade, when installed."""
+    sources = [a for a in ctx.planned if isinstance(a, PatchAttack) and a.base is not None]
+    net = open_patch_refine(ctx.models_dir, max(1, ctx.threads)) if sources else None
+    return [] if net is None else [PatchRefineAttack(s, net) for s in sources]

@@ -1,0 +1,295 @@
+"""`train patch-refine` / `export-patch-refine`: the RefineNet that reads pasted patches.
+
+`patches zD+G` blends decoded patches over the cascade's image by a fixed rule; the cascade
+never sees the patches. This net does: given the cascade image, the pasted patches' mean and
+coverage, and flags (colour shipped; shapes true or inferred), it predicts the photo as a
+residual over that blend, its last conv zeroed so that training starts exactly at the blend
+(it begins no weaker than the attack it extends). Trained on `train patchdata` arrays with
+1 - SSIM (what the audit gates on) plus L1.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .losses import ssim_loss
+from .nets import SIZE_MULTIPLE
+
+CHANNELS = 9  # base RGB, patch mean RGB, coverage, colour shipped, shapes true
+WIDTHS = (16, 32, 48, 64, 96, 128, 128)  # full resolution down to 1/64
+BASES = {False: "base_zD", True: "base_zDC"}
+PASTES = {False: "G", True: "K"}
+
+
+def block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    """3×3 conv (stride 1 or 2), BN, leaky ReLU."""
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.LeakyReLU(0.2)
+    )
+
+
+class PatchRefineNet(nn.Module):
+    """A compact U-Net residual over `patches.blend(base, pasted)`, in logit space: few
+    channels at full resolution (the patches' detail passes through the blend), most at 1/16."""
+
+    def __init__(self, width: float = 1.0):
+        super().__init__()
+        chans = [max(8, int(round(c * width))) for c in WIDTHS]
+        self.stem = block(CHANNELS, chans[0])
+        self.down = nn.ModuleList(block(a, b, 2) for a, b in zip(chans, chans[1:], strict=False))
+        self.up = nn.ModuleList(block(b + a, a) for a, b in zip(chans[:-1], chans[1:], strict=True))
+        self.head = nn.Conv2d(chans[0], 3, 3, 1, 1)
+        nn.init.zeros_(self.head.weight)  # training starts exactly at the blend
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 9, H, W) -> (B, 3, H, W) image in [-1, 1]; H, W multiples of 64."""
+        base, mean, cover = x[:, :3], x[:, 3:6], x[:, 6:7]
+        start = (cover * mean + (1 - cover) * base).clamp(-0.99, 0.99)
+        feats = [self.stem(x)]
+        for layer in self.down:
+            feats.append(layer(feats[-1]))
+        y = feats.pop()
+        for layer in reversed(self.up):
+            skip = feats.pop()
+            y = layer(torch.cat([F.interpolate(y, size=skip.shape[-2:], mode="nearest"), skip], 1))
+        return torch.tanh(self.head(y) + 0.5 * torch.log((1 + start) / (1 - start)))
+
+
+def inputs(view: dict, colour: bool, true_shapes: bool) -> np.ndarray:
+    """(9, H, W) float32 net input of one camera's arrays."""
+    tag = PASTES[true_shapes]
+    base = view[BASES[colour]].astype(np.float32) / 127.5 - 1
+    mean = view[f"mean_{tag}"].astype(np.float32) / 127.5 - 1
+    cover = view[f"cover_{tag}"].astype(np.float32)[..., None] / 255
+    h, w = cover.shape[:2]
+    flags = np.broadcast_to(np.float32([colour, true_shapes]), (h, w, 2))
+    return np.concatenate([base, mean, cover, flags], -1).transpose(2, 0, 1).copy()
+
+
+def load_views(root: Path, scenes: list[str]) -> list[dict]:
+    """Every camera's arrays of `scenes` under `root` (the `train patchdata` output)."""
+    views = []
+    for name in scenes:
+        index = json.loads((root / name / "index.json").read_text())
+        for v in index["views"]:
+            with np.load(root / name / v["file"]) as z:
+                views.append({k: z[k] for k in z.files} | {"scene": name, "name": v["name"]})
+    return views
+
+
+def sample_batch(views: list[dict], rng: np.random.Generator, batch: int, crop: int):
+    """Random cameras, settings, crops and flips: (input, target) tensors."""
+    xs, ys = [], []
+    for _ in range(batch):
+        v = views[rng.integers(len(views))]
+        x = inputs(v, bool(rng.integers(2)), bool(rng.random() < 0.3))
+        y = v["photo"].astype(np.float32).transpose(2, 0, 1) / 127.5 - 1
+        h, w = y.shape[1:]
+        top, left = rng.integers(h - crop + 1), rng.integers(w - crop + 1)
+        window = (slice(None), slice(top, top + crop), slice(left, left + crop))
+        x, y = x[window], y[window]
+        if rng.integers(2):
+            x, y = x[:, :, ::-1], y[:, :, ::-1]
+        xs.append(np.ascontiguousarray(x))
+        ys.append(np.ascontiguousarray(y))
+    return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
+
+
+def padded(x: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+    """`x` replicate-padded to multiples of the U-Net's 64, and its original size."""
+    h, w = x.shape[-2:]
+    ph, pw = -h % SIZE_MULTIPLE, -w % SIZE_MULTIPLE
+    return F.pad(x, (0, pw, 0, ph), mode="replicate"), h, w
+
+
+def run_full(net: PatchRefineNet, x: np.ndarray) -> np.ndarray:
+    """The net on one whole camera: (H, W, 3) image in [0, 1]."""
+    with torch.no_grad():
+        t, h, w = padded(torch.from_numpy(x)[None])
+        out = net(t)[0, :, :h, :w]
+    return ((out.numpy().transpose(1, 2, 0) + 1) / 2).clip(0, 1)
+
+
+def evaluate(net: PatchRefineNet, views: list[dict]) -> dict[str, float]:
+    """Mean SSIM (the scan's measure) of the blend and of the net, per setting, and of the
+    cascade images alone."""
+    from ..scores import Target, score
+
+    net.eval()
+    sums: dict[str, list[float]] = {}
+    for v in views:
+        target = Target.of(v["photo"].astype(np.float32) / 255)
+        for colour in (False, True):
+            key = "zDC" if colour else "zD"
+            base = v[BASES[colour]].astype(np.float32) / 255
+            sums.setdefault(f"cascade {key}", []).append(score(base, target).ssim)
+            for true_shapes in (False, True):
+                x = inputs(v, colour, true_shapes)
+                name = f"{key}+{PASTES[true_shapes]}"
+                sums.setdefault(f"patches {name}", []).append(score(_blend01(x), target).ssim)
+                sums.setdefault(f"net {name}", []).append(score(run_full(net, x), target).ssim)
+    net.train()
+    return {k: float(np.mean(s)) for k, s in sums.items()}
+
+
+def _blend01(x: np.ndarray) -> np.ndarray:
+    """The fixed-rule blend of one input, (H, W, 3) in [0, 1] (what `patches.blend` gives)."""
+    cover = x[6][None]
+    out = cover * x[3:6] + (1 - cover) * x[:3]
+    return ((out.transpose(1, 2, 0) + 1) / 2).clip(0, 1)
+
+
+@dataclass
+class PatchRefineConfig:
+    """Training settings."""
+
+    steps: int = 3000
+    batch: int = 8
+    crop: int = 192
+    lr: float = 1e-3
+    width: float = 1.0
+    l1: float = 0.5
+    seed: int = 0
+    threads: int = 2
+    eval_every: int = 250
+
+
+def fit_patch_refine(
+    root: Path, train: list[str], val: list[str], run_dir: Path, cfg: PatchRefineConfig
+) -> dict:
+    """Train (resuming from run_dir/last.pt), keeping the best validation SSIM's weights."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    views, held = load_views(root, train), load_views(root, val)
+    net = PatchRefineNet(cfg.width)
+    opt = torch.optim.Adam(net.parameters(), cfg.lr)
+    last, step, best = run_dir / "last.pt", 0, None
+    if last.is_file():
+        state = torch.load(last, weights_only=False, map_location="cpu")
+        net.load_state_dict({k: v.float() for k, v in state["model"].items()})
+        if "optim" in state:
+            opt.load_state_dict(state["optim"])
+        step, best = state["step"], state.get("best")
+    sched = lambda s: 0.5 * (1 + np.cos(np.pi * min(s / cfg.steps, 1.0)))  # noqa: E731
+    start = time.time()
+    with open(run_dir / "log.jsonl", "a") as log:
+        while step < cfg.steps:
+            rng = np.random.default_rng([cfg.seed, step])
+            x, y = sample_batch(views, rng, cfg.batch, cfg.crop)
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * sched(step)
+            pred = net(x)
+            loss = ssim_loss(pred, y) + cfg.l1 * (pred - y).abs().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                metrics = evaluate(net, held)
+                gain = _gain(metrics)
+                record = {"step": step, "loss": float(loss), "s": round(time.time() - start, 1)}
+                log.write(json.dumps(record | {"gain": gain} | metrics) + "\n")
+                log.flush()
+                if best is None or gain > best["gain"]:
+                    best = metrics | {"gain": gain, "step": step}
+                    torch.save({"model": net.state_dict(), "step": step}, run_dir / "best.pt")
+                state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
+                state |= {"best": best, "config": asdict(cfg), "train": train, "val": val}
+                torch.save(state, run_dir / "tmp.pt")
+                (run_dir / "tmp.pt").replace(last)
+    return best or {}
+
+
+def _gain(metrics: dict[str, float]) -> float:
+    """Mean SSIM gain of the net over the blend it starts from, over the four settings."""
+    names = [k[4:] for k in metrics if k.startswith("net ")]
+    return float(np.mean([metrics[f"net {n}"] - metrics[f"patches {n}"] for n in names]))
+
+
+# ---------------------------------------------------------------- export
+
+
+def load_patch_refine(path: Path) -> tuple[PatchRefineNet, dict]:
+    """The net of a checkpoint (best.pt, last.pt or a compact one) and its step."""
+    state = torch.load(path, weights_only=False, map_location="cpu")
+    cfg = state.get("config") or asdict(PatchRefineConfig())
+    net = PatchRefineNet(cfg["width"])
+    net.load_state_dict({k: v.float() for k, v in state["model"].items()})
+    return net.eval(), {"step": state["step"], "config": cfg}
+
+
+def compact_patch_refine(run_dir: Path, out: Path) -> None:
+    """The best weights (fp16), step, config and record without optimiser state: small enough
+    to commit, and `fit_patch_refine` resumes from it when copied to RUN_DIR/last.pt."""
+    net, record = load_patch_refine(run_dir / "best.pt")
+    last = torch.load(run_dir / "last.pt", weights_only=False, map_location="cpu")
+    state = {"model": {k: v.half() for k, v in net.state_dict().items()}, "step": record["step"]}
+    state |= {k: last.get(k) for k in ("config", "best", "train", "val")}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, out)
+
+
+def export_patch_refine(run_dir: Path, models_dir: Path, size: int) -> dict:
+    """run_dir/best.pt as models_dir/patch_refine.onnx (fp16 weights), recorded as the
+    manifest's "patch_refine" with its training record and validation."""
+    import onnxruntime as ort
+
+    from .export import store_fp16
+    from .export_reid import sha256, write_manifest_key
+
+    net, record = load_patch_refine(run_dir / "best.pt")
+    last = torch.load(run_dir / "last.pt", weights_only=False, map_location="cpu")
+    path = models_dir / "patch_refine.onnx"
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1, 1, (1, CHANNELS, 128, 192)).astype(np.float32)
+    x[:, 6:] = (x[:, 6:] + 1) / 2
+    with torch.no_grad():
+        want = net(torch.from_numpy(x)).numpy()
+        torch.onnx.export(
+            net,
+            (torch.from_numpy(x),),
+            str(path),
+            input_names=["x"],
+            output_names=["out"],
+            dynamic_axes={"x": {2: "H", 3: "W"}, "out": {2: "H", 3: "W"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    store_fp16(path)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    diff = float(np.abs(session.run(None, {"x": x})[0] - want).max())
+    entry = {
+        "file": path.name,
+        "sha256": sha256(path),
+        "bytes": path.stat().st_size,
+        "opset": 17,
+        "size": size,
+        "size_multiple": SIZE_MULTIPLE,
+        "inputs": {
+            "x": "1x9xHxW: base RGB, patch mean RGB (both [-1, 1]), coverage w / (w + PRIOR), "
+            "colour shipped, shapes true (0 / 1 planes)"
+        },
+        "output": "out: 1x3xHxW image in [-1, 1]",
+        # "steps": the cumulative steps behind these weights (a resumed run adds to them).
+        "training": {**record["config"], "schedule_steps": record["config"]["steps"]}
+        | {
+            "steps": record["step"],
+            "scenes": last.get("train"),
+            "validation_scenes": last.get("val"),
+        },
+        "validation": last.get("best"),
+        "parity_max_abs_diff": diff,
+        "weights": "fp16",
+    }
+    write_manifest_key(models_dir, "patch_refine", entry)
+    return entry

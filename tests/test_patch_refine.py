@@ -1,0 +1,107 @@
+"""The patch RefineNet: its training data is what scanning feeds it, and it starts at the blend."""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from conftest import EXAMPLE, REPO, run_cli, run_summary
+
+from sfmaudit.geometry import load_geometry_entry
+from sfmaudit.patch_refine import PatchRefineEntry, PatchRefiner, load_patch_refine_entry
+from sfmaudit.patches import blend
+from sfmaudit.scores import Target, score
+from sfmaudit.train.patch_refine import (
+    CHANNELS,
+    PatchRefineNet,
+    _blend01,
+    export_patch_refine,
+    inputs,
+)
+from sfmaudit.train.patchdata import scene_views
+
+needs_head = pytest.mark.skipif(
+    load_geometry_entry(REPO / "models") is None, reason="no geometry head shipped"
+)
+
+
+def _pasted(h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Random (weighted sum, weights) of pasted patches, half the pixels uncovered."""
+    rng = np.random.default_rng(seed)
+    weight = rng.uniform(0, 3, (h, w)).astype(np.float32) * (rng.random((h, w)) < 0.5)
+    return (rng.random((h, w, 3)) * weight[..., None]).astype(np.float32), weight
+
+
+def test_an_untrained_patch_refine_net_returns_the_blend_it_starts_from():
+    x = np.random.default_rng(0).uniform(-0.9, 0.9, (2, CHANNELS, 64, 128)).astype(np.float32)
+    x[:, 6:] = (x[:, 6:] + 0.9) / 1.8
+    with torch.no_grad():
+        out = PatchRefineNet(width=0.1)(torch.from_numpy(x)).numpy()
+    want = np.stack([_blend01(v) for v in x]).transpose(0, 3, 1, 2) * 2 - 1
+    assert np.abs(out - want).max() < 1e-5
+
+
+@pytest.fixture(scope="module")
+def zero_net(tmp_path_factory) -> PatchRefiner:
+    """An exported untrained net: any difference from the blend is the plumbing's."""
+    run = tmp_path_factory.mktemp("run")
+    net = PatchRefineNet(width=0.1)
+    cfg = {"width": 0.1, "steps": 1}
+    torch.save({"model": net.state_dict(), "step": 1, "config": cfg}, run / "best.pt")
+    torch.save({"model": net.state_dict(), "step": 1, "config": cfg}, run / "last.pt")
+    models = tmp_path_factory.mktemp("models")
+    entry = export_patch_refine(run, models, 64)
+    assert entry["parity_max_abs_diff"] < 1e-2  # fp16 weights
+    found = load_patch_refine_entry(models)
+    assert isinstance(found, PatchRefineEntry) and found.size == 64
+    return PatchRefiner(found)
+
+
+@pytest.mark.parametrize(("h", "w"), [(64, 96), (150, 201), (301, 97)])
+def test_the_scan_side_net_keeps_the_full_size_blend_where_it_corrects_nothing(zero_net, h, w):
+    base = np.random.default_rng(1).random((h, w, 3)).astype(np.float32)
+    pasted = _pasted(h, w)
+    got = zero_net(base, pasted, colour=True, true=False)
+    assert got.shape == (h, w, 3)
+    assert np.abs(got - blend(base, pasted)).max() < 0.02  # fp16 weights, the u8-free path
+
+
+@needs_head
+def test_patch_data_is_what_the_scan_attacks_with():
+    # The arrays' blend scores as the scan's own `patches zD+G` did at that camera: training
+    # sees exactly the inputs scanning gives the net (up to u8 rounding).
+    views = scene_views(EXAMPLE, EXAMPLE / "images", 128)
+    for view in itertools.islice(views, 2):
+        arrays, ssim = view["arrays"], view["ssim"]
+        target = Target.of(arrays["photo"].astype(np.float32) / 255)
+        for colour, name in ((False, "patches zD+G"), (True, "patches zDC+G")):
+            got = score(_blend01(inputs(arrays, colour, False)), target).ssim
+            assert abs(got - ssim[name]) < 0.01, (name, got, ssim[name])
+        assert arrays["cover_K"].max() > 0 and arrays["cover_G"].max() > 0
+
+
+@pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
+def test_a_scan_runs_the_patch_refine_net_in_both_settings(tmp_path):
+    summary = run_summary(
+        "scan", EXAMPLE, "--max-cameras", "1", "--size", "256", "--no-reid", "-o", tmp_path / "r"
+    )
+    names = {c["name"] for c in summary["cameras"][0]["candidates"]}
+    assert {"cascade zDC+K", "cascade zDC+G"} <= names
+
+
+@pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
+def test_a_tampered_patch_refine_net_is_one_line_and_exit_2(tmp_path):
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models", models)
+    with open(models / "patch_refine.onnx", "ab") as f:
+        f.write(b"\0")
+    result = run_cli(
+        "scan", str(EXAMPLE), "--models", str(models), "--max-cameras", "1", "--size", "128",
+        "--no-reid", "-o", str(tmp_path / "r"),
+    )  # fmt: skip
+    output = result.out + result.err
+    assert result.code == 2 and "sha256" in output and "Traceback" not in output
+    assert not (tmp_path / "r").exists()
