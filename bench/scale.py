@@ -322,6 +322,10 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
 
 
 SCAN_STAGES = ("render_s", "visib_s", "coarse_s", "refine_s", "score_s", "subsets_s", "reid_s")
+# The release and paper-setting attacks' stages (decode_s and paste_s are inside patches_s and
+# geometry_s), shown for the default scans.
+ATTACK_STAGES = ("patches_s", "decode_s", "paste_s", "geometry_s", "composite_s", "patch_refine_s")
+DEFAULTS_BUDGET = 1.5  # CPU s per camera for the default scan (issue 25)
 
 
 def scan_wall(root: Path, args: list[str]) -> dict:
@@ -340,7 +344,7 @@ def scan_wall(root: Path, args: list[str]) -> dict:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     stages: dict[str, float] = {}
     for cam in summary["cameras"]:
-        for key in SCAN_STAGES:
+        for key in SCAN_STAGES + ATTACK_STAGES:
             stages[key] = stages.get(key, 0.0) + cam["timing_s"].get(key, 0.0)
     cameras = max(len(summary["cameras"]), 1)
     return {
@@ -363,6 +367,11 @@ def scan_costs(points: int, cameras: int, sample: int, size: int, full: bool) ->
         "jobs2": scan_wall(root, [*sampled, "--jobs", "2", "--no-subsets"]),
         "subsets": scan_wall(root, [*sampled, "--jobs", "2"]),
     }
+    # The defaults as a CI user runs them: subsets, release setting, re-identification, one
+    # worker per core; four times the sample as well, so start-up and per-camera cost separate.
+    defaults = ["--size", str(size), "--max-cameras"]
+    out["defaults"] = scan_wall(root, [*defaults, str(sample)])
+    out["defaults_x4"] = scan_wall(root, [*defaults, str(4 * sample)])
     if full:
         out["full"] = scan_wall(root, [*common, "--jobs", "2", "--no-subsets"])
     return out
@@ -384,6 +393,8 @@ def scan_table(cost: dict, size: int) -> str:
     ]
     runs = [("--jobs 1 --threads 1 --no-subsets", j1), ("--jobs 2 --no-subsets", j2)]
     runs.append(("--jobs 2 (subset attacks)", sub))
+    if "defaults" in cost:
+        runs += [("defaults", cost["defaults"]), ("defaults", cost["defaults_x4"])]
     if "full" in cost:
         runs.append(("full map, --jobs 2 --no-subsets", cost["full"]))
     for label, r in runs:
@@ -397,10 +408,33 @@ def scan_table(cost: dict, size: int) -> str:
         "each, same cameras).",
         "",
         "Seconds per camera by stage (`--jobs 1`, one thread, so wall ≈ CPU): "
-        + ", ".join(f"{k[:-2]} {v:.3f}" for k, v in stages.items())
+        + ", ".join(f"{k[:-2]} {v:.3f}" for k, v in stages.items() if k in SCAN_STAGES)
         + ".",
     ]
+    if "defaults" in cost:
+        lines += defaults_lines(cost["defaults"], cost["defaults_x4"])
     return "\n".join(lines) + "\n"
+
+
+def defaults_lines(small: dict, large: dict) -> list[str]:
+    """The default scan against its budget: CPU s per camera, start-up split off."""
+    per_camera = (large["cpu_s"] - small["cpu_s"]) / max(large["cameras"] - small["cameras"], 1)
+    start = small["cpu_s"] - per_camera * small["cameras"]
+    overall = small["cpu_s"] / small["cameras"]
+    verdict = "meets" if overall <= DEFAULTS_BUDGET else "misses"
+    stages = large["stage_s_per_camera"]
+    return [
+        "",
+        f"**Defaults** (no options but `--size` and `--max-cameras`: subset attacks, the release "
+        f"setting with every camera's keypoint shapes, re-identification, one worker per core): "
+        f"{overall:.2f} CPU s per camera over {small['cameras']} cameras, start-up included, "
+        f"which {verdict} the {DEFAULTS_BUDGET} CPU s budget; from the two runs, "
+        f"{per_camera:.2f} CPU s per further camera after {start:.1f} CPU s of start-up (map, "
+        "models, the re-identification gallery of every photo). Each worker's seconds per "
+        "camera by stage (wall, two workers on two cores): "
+        + ", ".join(f"{k[:-2]} {v:.3f}" for k, v in stages.items() if v)
+        + ".",
+    ]
 
 
 def table(rows: list[dict], size: int) -> str:

@@ -24,6 +24,7 @@ from .baseline import apply as apply_baseline
 from .executor import run_views
 from .files import atomic_write
 from .markdown import markdown_summary
+from .memory import tune_malloc
 from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
 from .report import ReportFolder, write_report, write_thumbs
 from .results import CameraResult
@@ -224,6 +225,7 @@ def audit(request: Request, reporter: Reporter | None = None) -> Audit:
     from .cluster import RayScan
 
     say = reporter or Silent()
+    tune_malloc()  # forked workers inherit it; Ray workers apply it themselves
     options = request.options
     if request.tour:  # the tour's report also opens every camera's images at full size
         options = replace(options, full_size=True)

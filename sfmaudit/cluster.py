@@ -171,6 +171,10 @@ def _worker_plan(ref: Any) -> tuple[ScanPlan, Path]:
     if key not in _WORKER:
         import ray
 
+        from .memory import tune_malloc
+
+        tune_malloc()
+
         for _, scratch in _WORKER.values():
             scratch.cleanup()  # a new scan: the last one's models and sessions can go
         _WORKER.clear()

@@ -163,9 +163,13 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     """The points the view shows as keypoints: their positions, the map's descriptors, shapes
     inferred from the neighbourhood. At a registered camera, its own observations (exact
     positions, every observed point); elsewhere, the points the z-buffer and the sparse
-    visibility test keep at the report's size, projected."""
+    visibility test keep at the report's size, projected. None where the camera's own
+    keypoints (true shapes) ship."""
     sfm = ctx.sfm
-    if sfm.descriptors is None:
+    if sfm.descriptors is None or ctx.keypoints() is not None:
+        # Where the camera ships its keypoints' true shapes, the release attack pastes them:
+        # guessing them adds nothing (on the room, never the best of 24 cameras by any
+        # metric) and would cost the scan a third of its time (bench/results/scale.md).
         return None
     found = _observed(sfm, ctx.view.image_id)
     if found is None:

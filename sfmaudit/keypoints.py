@@ -53,17 +53,15 @@ def to_window(xy: np.ndarray, frames: np.ndarray, crop) -> tuple[np.ndarray, np.
     return pos, np.diag([flip * sx, sy]) @ frames
 
 
-def _bilinear(patches: np.ndarray, rows: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Bilinear samples of patches[rows] (N, P, P, C) at fractional (r, c), edges clamped."""
-    p = patches.shape[1]
-    r, c = np.clip(r, 0, p - 1), np.clip(c, 0, p - 1)
-    r0, c0 = np.minimum(r.astype(np.int64), p - 2), np.minimum(c.astype(np.int64), p - 2)
-    fr, fc = (r - r0)[:, None], (c - c0)[:, None]
-    flat = patches.reshape(len(patches), p * p, -1)
-    at = lambda dr, dc: flat[rows, (r0 + dr) * p + c0 + dc]  # noqa: E731
-    return (at(0, 0) * (1 - fc) + at(0, 1) * fc) * (1 - fr) + (
-        at(1, 0) * (1 - fc) + at(1, 1) * fc
-    ) * fr
+TEMPLATE = 16  # weight template samples per patch sample: its edge is 1/16 sample soft
+
+
+def _weight_template(p: int, support: float, falloff: float) -> np.ndarray:
+    """The paste weight (SIFT-window Gaussian) over a patch's square, TEMPLATE× finer."""
+    grid = (np.arange(TEMPLATE * p) + 0.5) / TEMPLATE - 0.5  # patch sample coordinates
+    q = (grid - (p - 1) / 2) * support / p  # keypoint scales from the centre
+    g = np.exp(-(q**2) / (2 * (falloff * support) ** 2))
+    return np.outer(g, g).astype(np.float32)
 
 
 def paste_patches(
@@ -80,45 +78,48 @@ def paste_patches(
     """Weighted sum (H, W, C) of patches pasted through their frames, and the weights (H, W).
 
     Each patch covers `support` keypoint scales; its weight is a Gaussian of `falloff`·support
-    (SIFT's window is about this wide), times `gain` (N,) per keypoint if given.
+    (SIFT's window is about this wide), times `gain` (N,) per keypoint if given. Each patch is
+    resampled bilinearly (edges clamped) into its bounding box by one affine warp; boxes whose
+    pixels would pass `max_pairs` in all are dropped, the largest first.
     """
     h, w = shape
     c = patches.shape[-1]
-    acc, weight = np.zeros((h * w, c), np.float64), np.zeros(h * w, np.float64)
+    acc, weight = np.zeros((h, w, c), np.float32), np.zeros((h, w), np.float32)
     if not len(pos):
-        return acc.reshape(h, w, c).astype(np.float32), weight.reshape(h, w).astype(np.float32)
+        return acc, weight
     inv = np.linalg.inv(frames)
     half = np.abs(frames).sum(2) * support / 2  # (N, 2) bounding half-extent in x, y
     x0 = np.clip(np.floor(pos[:, 0] - half[:, 0]), 0, w).astype(np.int64)
     x1 = np.clip(np.ceil(pos[:, 0] + half[:, 0]), 0, w).astype(np.int64)
     y0 = np.clip(np.floor(pos[:, 1] - half[:, 1]), 0, h).astype(np.int64)
     y1 = np.clip(np.ceil(pos[:, 1] + half[:, 1]), 0, h).astype(np.int64)
-    bw, bh = np.maximum(x1 - x0, 0), np.maximum(y1 - y0, 0)
-    area = bw * bh
+    area = np.maximum(x1 - x0, 0) * np.maximum(y1 - y0, 0)
     order = np.argsort(area)  # the largest go last, so a too-large set drops them first
-    keep = order[np.cumsum(area[order]) <= max_pairs]
-    area = area[keep]
-    k = np.repeat(keep, area)
-    local = np.arange(len(k)) - np.repeat(np.cumsum(area) - area, area)
-    px = x0[k] + local % bw[k]
-    py = y0[k] + local // bw[k]
-    # float32 from here: pixel offsets of a few hundred px and patch coordinates need no more.
-    d = np.stack([px + 0.5 - pos[k, 0], py + 0.5 - pos[k, 1]], 1).astype(np.float32)
-    q = np.einsum("nij,nj->ni", inv.astype(np.float32)[k], d)  # in keypoint scales
-    inside = (np.abs(q) < support / 2).all(1)
-    k, px, py, q = k[inside], px[inside], py[inside], q[inside]
-    sigma = falloff * support
-    wgt = np.exp(-(q * q).sum(1) / np.float32(2 * sigma**2))
-    if gain is not None:
-        wgt *= gain[k]
+    keep = order[(np.cumsum(area[order]) <= max_pairs) & (area[order] > 0)]
     p = patches.shape[1]
-    grid = (q / support + 0.5) * p - 0.5  # patch sample coordinates (col, row)
-    values = _bilinear(patches.astype(np.float32), k, grid[:, 1], grid[:, 0])
-    pixel = py * w + px
-    weight += np.bincount(pixel, wgt, h * w)
-    for ch in range(c):
-        acc[:, ch] += np.bincount(pixel, values[:, ch] * wgt, h * w)
-    return acc.reshape(h, w, c).astype(np.float32), weight.reshape(h, w).astype(np.float32)
+    # A box pixel (x, y) maps to patch sample (col, row) = A (x, y) + t, at its pixel centre.
+    lin = inv * (p / support)
+    corner = np.stack([x0 + 0.5, y0 + 0.5], 1) - pos
+    shift = np.einsum("nij,nj->ni", lin, corner) + (p - 1) / 2
+    maps = np.concatenate([lin, shift[:, :, None]], 2).astype(np.float32)
+    # The weight template's own coordinates: TEMPLATE× finer, zero outside the square.
+    tmaps = maps * TEMPLATE
+    tmaps[:, :, 2] += (TEMPLATE - 1) / 2
+    template = _weight_template(p, support, falloff)
+    gains = np.ones(len(pos), np.float32) if gain is None else np.asarray(gain, np.float32)
+    patches = np.ascontiguousarray(patches, np.float32)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for i in keep:
+        size = (int(x1[i] - x0[i]), int(y1[i] - y0[i]))
+        value = cv2.warpAffine(
+            patches[i], maps[i], size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+        )
+        wt = cv2.warpAffine(template, tmaps[i], size, flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        wt *= gains[i]
+        box = (slice(y0[i], y1[i]), slice(x0[i], x1[i]))
+        acc[box] += value.reshape(size[1], size[0], c) * wt[..., None]
+        weight[box] += wt
+    return acc, weight
 
 
 @dataclass(frozen=True)

@@ -84,12 +84,15 @@ def test_patch_data_is_what_the_scan_attacks_with():
 
 
 @pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
-def test_a_scan_runs_the_patch_refine_net_in_both_settings(tmp_path):
+def test_the_patch_refine_net_runs_in_the_release_and_the_paper_setting(tmp_path):
     summary = run_summary(
-        "scan", EXAMPLE, "--max-cameras", "1", "--size", "256", "--no-reid", "-o", tmp_path / "r"
-    )
-    names = {c["name"] for c in summary["cameras"][0]["candidates"]}
-    assert {"cascade zDC+K", "cascade zDC+G"} <= names
+        "compare", EXAMPLE, "--strip", "keypoints", "--max-cameras", "1", "--size", "256",
+        "--no-reid", "-o", tmp_path / "r",
+    )  # fmt: skip
+    names = [{c["name"] for c in v["cameras"][0]["candidates"]} for v in summary["variants"]]
+    # Unstripped, the camera's true shapes ship: no shapes are guessed there.
+    assert {"cascade zDC+K", "cascade zD+K"} <= names[0] and not any("+G" in n for n in names[0])
+    assert {"cascade zDC+G", "cascade zD+G"} <= names[1] and not any("+K" in n for n in names[1])
 
 
 @pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
