@@ -202,7 +202,8 @@ def fit_patch_refine(
                 log.flush()
                 if best is None or gain > best["gain"]:
                     best = metrics | {"gain": gain, "step": step}
-                    torch.save({"model": net.state_dict(), "step": step}, run_dir / "best.pt")
+                    keep = {"model": net.state_dict(), "step": step, "config": asdict(cfg)}
+                    torch.save(keep, run_dir / "best.pt")
                 state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
                 state |= {"best": best, "config": asdict(cfg), "train": train, "val": val}
                 torch.save(state, run_dir / "tmp.pt")
@@ -222,6 +223,9 @@ def _gain(metrics: dict[str, float]) -> float:
 def load_patch_refine(path: Path) -> tuple[PatchRefineNet, dict]:
     """The net of a checkpoint (best.pt, last.pt or a compact one) and its step."""
     state = torch.load(path, weights_only=False, map_location="cpu")
+    beside = path.with_name("last.pt")  # the first run's best.pt kept no config
+    if "config" not in state and beside.is_file() and beside != path:
+        state["config"] = torch.load(beside, weights_only=False, map_location="cpu")["config"]
     cfg = state.get("config") or asdict(PatchRefineConfig())
     net = PatchRefineNet(cfg["width"])
     net.load_state_dict({k: v.float() for k, v in state["model"].items()})
