@@ -313,6 +313,7 @@ def measure(points: int, cameras: int, runs: int, views: int, size: int) -> dict
         "text_info_wall_s": float(np.median([r["wall_s"] for r in texts])),
         "text_info_peak_mib": float(max(r["peak_mib"] for r in texts)),
         "text_info_anon_mib": float(max(r["anon_mib"] for r in texts)),
+        "text_mib": text_mib(root.name),
         "scan1_wall_s": float(np.median([r["wall_s"] for r in starts])),
         "scan1_peak_mib": float(max(r["peak_mib"] for r in starts)),
         "scan1_anon_mib": float(max(r["anon_mib"] for r in starts)),
@@ -356,7 +357,9 @@ def scan_wall(root: Path, args: list[str]) -> dict:
     }
 
 
-def scan_costs(points: int, cameras: int, sample: int, size: int, full: bool) -> dict:
+def scan_costs(
+    points: int, cameras: int, sample: int, size: int, full: bool, full_defaults: bool = False
+) -> dict:
     """Per-camera stage costs, --jobs 1 against --jobs 2 on one sample, and the full scan."""
     root = build(points, cameras)
     common = ["--size", str(size), "--no-reid"]
@@ -372,6 +375,8 @@ def scan_costs(points: int, cameras: int, sample: int, size: int, full: bool) ->
     defaults = ["--size", str(size), "--max-cameras"]
     out["defaults"] = scan_wall(root, [*defaults, str(sample)])
     out["defaults_x4"] = scan_wall(root, [*defaults, str(4 * sample)])
+    if full_defaults:  # every camera of the map, as a release's CI scan runs it
+        out["full_defaults"] = scan_wall(root, ["--size", str(size)])
     if full:
         out["full"] = scan_wall(root, [*common, "--jobs", "2", "--no-subsets"])
     return out
@@ -395,6 +400,8 @@ def scan_table(cost: dict, size: int) -> str:
     runs.append(("--jobs 2 (subset attacks)", sub))
     if "defaults" in cost:
         runs += [("defaults", cost["defaults"]), ("defaults", cost["defaults_x4"])]
+    if "full_defaults" in cost:
+        runs.append(("full map, defaults", cost["full_defaults"]))
     if "full" in cost:
         runs.append(("full map, --jobs 2 --no-subsets", cost["full"]))
     for label, r in runs:
@@ -412,29 +419,38 @@ def scan_table(cost: dict, size: int) -> str:
         + ".",
     ]
     if "defaults" in cost:
-        lines += defaults_lines(cost["defaults"], cost["defaults_x4"])
+        lines += defaults_lines(cost["defaults"], cost["defaults_x4"], cost.get("full_defaults"))
     return "\n".join(lines) + "\n"
 
 
-def defaults_lines(small: dict, large: dict) -> list[str]:
-    """The default scan against its budget: CPU s per camera, start-up split off."""
+def defaults_lines(small: dict, large: dict, whole: dict | None = None) -> list[str]:
+    """The default scan against its budget: CPU s per camera, start-up split off; judged on
+    the whole map's scan when there is one, else on the larger sample."""
     per_camera = (large["cpu_s"] - small["cpu_s"]) / max(large["cameras"] - small["cameras"], 1)
     start = small["cpu_s"] - per_camera * small["cameras"]
-    overall = small["cpu_s"] / small["cameras"]
+    judged = whole or large
+    overall = judged["cpu_s"] / judged["cameras"]
     verdict = "meets" if overall <= DEFAULTS_BUDGET else "misses"
     stages = large["stage_s_per_camera"]
     return [
         "",
         f"**Defaults** (no options but `--size` and `--max-cameras`: subset attacks, the release "
         f"setting with every camera's keypoint shapes, re-identification, one worker per core): "
-        f"{overall:.2f} CPU s per camera over {small['cameras']} cameras, start-up included, "
-        f"which {verdict} the {DEFAULTS_BUDGET} CPU s budget; from the two runs, "
+        f"{overall:.2f} CPU s per camera over {judged['cameras']} cameras, start-up included, "
+        f"which {verdict} the {DEFAULTS_BUDGET} CPU s budget. From the two sampled runs, "
         f"{per_camera:.2f} CPU s per further camera after {start:.1f} CPU s of start-up (map, "
-        "models, the re-identification gallery of every photo). Each worker's seconds per "
-        "camera by stage (wall, two workers on two cores): "
+        "models, the re-identification gallery of every photo), so a sample of "
+        f"{small['cameras']} pays {small['cpu_s'] / small['cameras']:.2f} per camera. Each "
+        "worker's seconds per camera by stage (wall, two workers on two cores): "
         + ", ".join(f"{k[:-2]} {v:.3f}" for k, v in stages.items() if v)
         + ".",
     ]
+
+
+def text_mib(name: str) -> list[float]:
+    """MiB of the text copy's points3D.txt and images.txt."""
+    model = OUT / f"{name}_txt" / "sparse" / "0"
+    return [(model / f).stat().st_size / 2**20 for f in ("points3D.txt", "images.txt")]
 
 
 def table(rows: list[dict], size: int) -> str:
@@ -484,8 +500,7 @@ def table(rows: list[dict], size: int) -> str:
             "|---|---|---|---|---|---|",
         ]
         for r in texts:
-            model = OUT / f"{r['map']}_txt" / "sparse" / "0"
-            mib = [(model / f).stat().st_size / 2**20 for f in ("points3D.txt", "images.txt")]
+            mib = r.get("text_mib") or text_mib(r["map"])
             out.append(
                 f"| {r['map']} | {mib[0]:.0f} | {mib[1]:.0f} | {r['text_info_wall_s']:.2f} | "
                 f"{r['text_info_peak_mib']:.0f} | {r['text_info_anon_mib']:.0f} |"
@@ -506,6 +521,9 @@ def main() -> None:
     )
     ap.add_argument("--scan-cameras", type=int, default=16, help="cameras of the sampled scans")
     ap.add_argument("--full", action="store_true", help="and the full scan of every camera")
+    ap.add_argument(
+        "--full-defaults", action="store_true", help="and the default scan of every camera"
+    )
     ap.add_argument("--scan-only", action="store_true", help="only the scan part (reuse the rest)")
     ap.add_argument(
         "--keep-scan", action="store_true", help="remeasure the maps, keep the saved scan part"
@@ -533,7 +551,9 @@ def main() -> None:
         text += scan_table(saved_scan, args.size)
     elif args.scan:
         points, cameras = (int(v) for v in args.scan.split("x"))
-        doc["scan"] = scan_costs(points, cameras, args.scan_cameras, args.size, args.full)
+        doc["scan"] = scan_costs(
+            points, cameras, args.scan_cameras, args.size, args.full, args.full_defaults
+        )
         text += scan_table(doc["scan"], args.size)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.with_suffix(".md").write_text(text)

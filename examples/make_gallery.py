@@ -1,9 +1,10 @@
 """The README gallery: the attack on the bundled example map, one PNG strip per camera.
 
-Each strip is projected points | z+D | z+D+C in the paper's setting (the cascade: one
-descriptor per point, no keypoint geometry) | z+D and z+D+C in the release setting (the
-camera's own keypoints, shapes and descriptors from the database, decoded and pasted over the
-cascade's image) | the original photo, made by the same code as `sfmaudit scan` (plan_views,
+Each strip is projected points | z+D | z+D+C | z+D+G (patches through inferred shapes) and
+its patch RefineNet in the paper's setting (one descriptor per point, no keypoint geometry) |
+z+D, z+D+C and z+D+C's patch RefineNet in the release setting (the camera's own keypoints,
+shapes and descriptors from the database, decoded and pasted over the cascade's image) | the
+original photo, made by the same code as `sfmaudit scan` (plan_views,
 make_attack, scan_view) with whatever models are installed; with none, the interpolation
 fallback, and the README says so. Cameras are not hand-picked: `--cameras N` of the registered
 images spread over the map by farthest-point sampling from `--seed`, as `scan --max-cameras N`
@@ -39,10 +40,12 @@ from sfmaudit.attack import make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
 from sfmaudit.geometry import InferredPatchAttack, open_geometry  # noqa: E402
+from sfmaudit.patch_refine import PatchRefineAttack, open_patch_refine  # noqa: E402
 from sfmaudit.patches import PatchAttack, load_decoder_entry  # noqa: E402
 from sfmaudit.scan import Memo, image_thumb, load_view_photo, scan_view  # noqa: E402
 from sfmaudit.sfmmap import load_map  # noqa: E402
 from sfmaudit.source import open_source  # noqa: E402
+from sfmaudit.strip import StripSpec, strip  # noqa: E402
 from sfmaudit.viewpoints import plan_views  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "room"
@@ -112,22 +115,33 @@ def attack_text(attack: Attack, models_dir: Path) -> str:
     return text
 
 
-PANELS = ("paper z+D", "paper z+D+C", "paper z+D+G", "release z+D", "release z+D+C")
+PANELS = (
+    "paper z+D",
+    "paper z+D+C",
+    "paper z+D+G",
+    "paper z+D+G, patch RefineNet",
+    "release z+D",
+    "release z+D+C",
+    "release z+D+C, patch RefineNet",
+)
+PLAIN = ("paper z+D", "paper z+D+C")  # what shows without a decoder
 
 
 def gallery_body(rows: list[dict], attack: Attack, models_dir: Path, args, release: bool) -> str:
     """The markdown between the markers: how it was made, then one table row per camera."""
     setting = (
-        " Paper z+D+G: the camera's observed points with the map's descriptors, their "
-        "orientation and scale inferred by `geometry.onnx` from the neighbourhood, decoded "
-        "and pasted over the z+D image (`sfmaudit/geometry.py`). Release setting: each "
-        "camera's own keypoints (affine shape and descriptor, as the map's `database.db` ships "
-        "them) decoded by `decoder.onnx` and pasted over the cascade's image "
-        "(`sfmaudit/patches.py`)."
+        " Paper setting (the map as `--strip keypoints` writes it): z+D+G, the camera's "
+        "observed points with the map's descriptors, their orientation and scale inferred by "
+        "`geometry.onnx` from the neighbourhood, decoded and pasted over the z+D image "
+        "(`sfmaudit/geometry.py`). Release setting: each camera's own keypoints (affine shape "
+        "and descriptor, as the map's `database.db` ships them) decoded by `decoder.onnx` and "
+        "pasted over the cascade's image (`sfmaudit/patches.py`). Patch RefineNet: "
+        "`patch_refine.onnx` reading the cascade's image and those patches "
+        "(`sfmaudit/patch_refine.py`)."
         if release
         else " No descriptor decoder installed: the release setting is not shown."
     )
-    shown = [p for p in PANELS if release or p in ("paper z+D", "paper z+D+C")]
+    shown = [p for p in PANELS if release or p in PLAIN]
     lines = [
         f"The attack on the bundled synthetic map `examples/room` at {args.size}², "
         f"{len(rows)} cameras spread over the map (seed {args.seed}, not hand-picked), "
@@ -147,24 +161,35 @@ def gallery_body(rows: list[dict], attack: Attack, models_dir: Path, args, relea
 
 
 def _attacks(sfm, models_dir: Path, size: int, threads: int):
-    """The z+D+C and z+D cascades (scan's defaults) and, with a decoder, their release twins."""
+    """The z+D+C and z+D cascades (scan's defaults) and, with a decoder, the paper setting's
+    and the release setting's patch attacks on them (each with its patch RefineNet)."""
     manifest, cache = load_manifest(models_dir), SessionCache(threads)
     full = make_attack(sfm, manifest, cache, size=size, models_dir=models_dir)
     depth_sift = make_attack(
         sfm, manifest, cache, size=size, models_dir=models_dir, attrs=("z", "D")
     )
     entry = load_decoder_entry(models_dir)
-    patches: tuple[PatchAttack, ...] = ()
     found = open_geometry(models_dir, max(1, threads))
-    if entry is not None and sfm.keypoints is not None and full.cascade is not None and found:
-        head, decoder = found
-        patches = (
-            # The paper's setting: the points' descriptors, shapes inferred from context.
-            InferredPatchAttack(("z", "D"), decoder, depth_sift.name, head=head),
-            PatchAttack(("z", "D"), decoder, depth_sift.name),
-            PatchAttack(("z", "D", "C"), decoder, full.name),
-        )
-    return full, depth_sift, patches
+    refiner = open_patch_refine(models_dir, max(1, threads))
+    if entry is None or sfm.keypoints is None or full.cascade is None or not found or not refiner:
+        return full, depth_sift, (), ()
+    head, decoder = found
+    # The paper's setting: the points' descriptors, shapes inferred from context.
+    inferred = InferredPatchAttack(("z", "D"), decoder, depth_sift.name, head=head)
+    paper = (inferred, PatchRefineAttack(inferred, refiner))
+    true = PatchAttack(("z", "D", "C"), decoder, full.name)
+    release = (PatchAttack(("z", "D"), decoder, depth_sift.name), true)
+    return full, depth_sift, paper, (*release, PatchRefineAttack(true, refiner))
+
+
+def _images(sfm, view, cascades, size, photo, patches):
+    """One setting's result and each attack's image, cascades first (the map as it is)."""
+    memo: Memo = {}  # every attack's image and scores, by (points, attack key)
+    result = scan_view(
+        sfm, view, cascades, size, photo, None, thumb=size, floor=False, memo=memo,
+        patches=patches,
+    )  # fmt: skip
+    return result, [memo[((), a.key)] for a in (*cascades[::-1], *patches)]
 
 
 def make_gallery(
@@ -173,7 +198,8 @@ def make_gallery(
     """Attack `cameras` spread-out views of the example, write their strips into `out`."""
     with open_source(EXAMPLE, progress=False) as source:
         sfm = load_map(source, seed)
-        full, depth_sift, patches = _attacks(sfm, models_dir, size, threads)
+        full, depth_sift, paper, release = _attacks(sfm, models_dir, size, threads)
+        bare = strip(sfm, StripSpec.parse(["keypoints"]))  # what the paper's attacker holds
         views, _ = plan_views(sfm, cameras, 0, seed, size)
         out.mkdir(parents=True, exist_ok=True)
         rows, written = [], set()
@@ -181,21 +207,9 @@ def make_gallery(
             photo, note, _ = load_view_photo(view, size)
             if photo is None:
                 raise InputError(view.photo or EXAMPLE, f"{view.name}: {note}")
-            memo: Memo = {}  # every attack's image and scores, by (points, attack key)
-            result = scan_view(
-                sfm,
-                view,
-                (full, depth_sift),
-                size,
-                photo,
-                None,
-                thumb=size,
-                floor=False,
-                memo=memo,
-                patches=patches,
-            )
-            keys = [depth_sift.key, full.key] + [p.key for p in patches]
-            shown = [memo[((), k)] for k in keys]  # content (): the map as it is
+            result, shown = _images(bare, view, (full, depth_sift), size, photo, paper)
+            if release:
+                shown += _images(sfm, view, (full, depth_sift), size, photo, release)[1][2:]
             panels = [result.thumbs["points"]]
             panels += [image_thumb(image, size) for image, _ in shown]
             panels.append(result.thumbs["photo"])
@@ -203,12 +217,13 @@ def make_gallery(
             (out / name).write_bytes(strip_png(panels))
             written.add(name)
             rel = Path(os.path.relpath(out / name, REPO)).as_posix()  # as README links it
-            ssim = {p: scores.ssim for p, (_, scores) in zip(PANELS, shown, strict=False)}
+            named = PANELS if release else PLAIN
+            ssim = {p: scores.ssim for p, (_, scores) in zip(named, shown, strict=True)}
             rows.append({"camera": view.name, "png": rel, "ssim": ssim})
     for stale in out.glob("*.png"):
         if stale.name not in written:
             stale.unlink()  # a camera of an earlier run that this run did not pick
-    return rows, full, bool(patches)
+    return rows, full, bool(release)
 
 
 def main(argv: list[str] | None = None) -> int:

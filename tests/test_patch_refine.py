@@ -73,7 +73,7 @@ def test_the_scan_side_net_keeps_the_full_size_blend_where_it_corrects_nothing(z
 def test_patch_data_is_what_the_scan_attacks_with():
     # The arrays' blend scores as the scan's own `patches zD+G` did at that camera: training
     # sees exactly the inputs scanning gives the net (up to u8 rounding).
-    views = scene_views(EXAMPLE, EXAMPLE / "images", 128)
+    views = scene_views(EXAMPLE, EXAMPLE / "images", 128, models_dir=REPO / "models")
     for view in itertools.islice(views, 2):
         arrays, ssim = view["arrays"], view["ssim"]
         target = Target.of(arrays["photo"].astype(np.float32) / 255)
@@ -87,7 +87,7 @@ def test_patch_data_is_what_the_scan_attacks_with():
 def test_the_patch_refine_net_runs_in_the_release_and_the_paper_setting(tmp_path):
     summary = run_summary(
         "compare", EXAMPLE, "--strip", "keypoints", "--max-cameras", "1", "--size", "256",
-        "--no-reid", "-o", tmp_path / "r",
+        "--no-reid", "--models", REPO / "models", "-o", tmp_path / "r",
     )  # fmt: skip
     names = [{c["name"] for c in v["cameras"][0]["candidates"]} for v in summary["variants"]]
     # Unstripped, the camera's true shapes ship: no shapes are guessed there.

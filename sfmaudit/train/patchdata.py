@@ -42,15 +42,19 @@ def mean_and_cover(pasted: Pasted) -> tuple[np.ndarray, np.ndarray]:
     return to_u8(mean), to_u8(weight / (weight + PRIOR))
 
 
-def scene_views(project: Path, images: Path, size: int, seed: int = 0) -> Iterator[dict]:
+def scene_views(
+    project: Path, images: Path, size: int, seed: int = 0, models_dir: Path | None = None
+) -> Iterator[dict]:
     """Each scorable registered camera's arrays (see the module doc) and its scan scores."""
     with open_source(str(project), None, images, progress=False) as source:
         sfm = load_map(source, seed)
-    found = open_geometry(None, 1)  # one thread per net: run one process per core
+    found = open_geometry(models_dir, 1)  # one thread per net: run one process per core
     if found is None:
         raise RuntimeError("patchdata needs the geometry head and the decoder in models/")
     _, decoder = found
-    options = ScanOptions(size=size, seed=seed, virtual=0, reid=False, frame="full", threads=1)
+    options = ScanOptions(
+        size=size, seed=seed, virtual=0, models_dir=models_dir, reid=False, frame="full", threads=1
+    )
     plan = build_plan(sfm, variant_specs(["keypoints"], [], seed), options, Gate.parse(()))
     variant = plan.variants[0]
     for view in plan.views:
