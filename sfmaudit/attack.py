@@ -84,6 +84,7 @@ class ViewContext:
     timings: dict[str, float] = field(default_factory=dict)
     images: dict[str, np.ndarray] = field(default_factory=dict)  # attack name -> image
     scores: dict[str, Scores] = field(default_factory=dict)  # attack name -> scores
+    guess_shapes: bool = False  # guess keypoint shapes where true ones ship (steady tours)
     _renders: dict[int, FeatureMap] = field(default_factory=dict)
     _points: dict[tuple, tuple[FeatureMap, np.ndarray]] = field(default_factory=dict)
     _keypoints: list = field(default_factory=list)  # [] unread, [None | CameraKeypoints] read

@@ -166,7 +166,7 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     visibility test keep at the report's size, projected. None where the camera's own
     keypoints (true shapes) ship."""
     sfm = ctx.sfm
-    if sfm.descriptors is None or ctx.keypoints() is not None:
+    if sfm.descriptors is None or (ctx.keypoints() is not None and not ctx.guess_shapes):
         # Where the camera ships its keypoints' true shapes, the release attack pastes them:
         # guessing them adds nothing (on the room, never the best of 24 cameras by any
         # metric) and would cost the scan a third of its time (bench/results/scale.md).

@@ -113,6 +113,11 @@ class PatchRefineAttack:
         return "cascade " + self.source.name.split()[1]
 
     @property
+    def attrs(self) -> tuple[str, ...]:
+        """The map attributes it reads: its patches'."""
+        return self.source.attrs
+
+    @property
     def family(self) -> str:
         """Its patches' family: release patches or the paper setting's inferred ones."""
         return self.source.family

@@ -157,6 +157,13 @@ def _panel(
             return Panel(variant.label, _u8(ctx.image_of(best.name)), best.name, leak)
     by_name = {a.name: a for a in variant.attacks}
     registered = view.image_id is not None and show == "best"
+    if show == "steady" and view.image_id is not None:
+        # Scanning guesses no shapes where a camera ships its true ones; a steady tour shows
+        # the guessed ones there too, made apart (no photo, own memo) from the scored images.
+        ctx = ViewContext(
+            variant.sfm, view, size, None, variant.colour, {}, variant.content, guess_shapes=True
+        )
+        ctx.main = variant.attack
     for attack in preference(variant.attacks, registered):
         image = _run(ctx, attack, by_name)  # made already where the photo was scored
         if image is not None:
@@ -179,7 +186,8 @@ def preference(attacks: tuple[Attack, ...], registered: bool) -> list[Attack]:
 
     Release-setting patches first (they read the camera's own keypoints, so registered frames
     only), then paper-setting patches (shapes inferred from the points); within each, the one
-    with the most attributes first and composites after; last, the variant's own attack.
+    with the most attributes first (the patch RefineNet over patches before them) and
+    composites after; last, the variant's own attack.
     """
     patches = [
         a
@@ -188,7 +196,15 @@ def preference(attacks: tuple[Attack, ...], registered: bool) -> list[Attack]:
         and a.family in ("patches", "geometry", "composite")
         and (registered or a.setting != "release")
     ]
-    patches.sort(key=lambda a: (a.setting != "release", a.family == "composite", -len(_attrs(a))))
+    # An attack that reads another's patches (the patch RefineNet) goes before them.
+    patches.sort(
+        key=lambda a: (
+            a.setting != "release",
+            a.family == "composite",
+            -len(_attrs(a)),
+            getattr(a, "source", None) is None,
+        )
+    )
     return [*patches, attacks[0]]
 
 

@@ -30,10 +30,11 @@ def ray():
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """A models folder outside the package (so its bytes are shipped): zDC nets, VisibNet, the
-    decoder, the geometry head and reid."""
+    decoder, the geometry head, the patch RefineNet and reid."""
     folder = tmp_path_factory.mktemp("models")
     names = ("manifest.json", "coarse_zDC.onnx", "refine_zDC.onnx", "reid_effnetlite0.onnx")
-    for name in (*names, "visib_depth.onnx", "decoder.onnx", "geometry.onnx"):
+    extra = ("visib_depth.onnx", "decoder.onnx", "geometry.onnx", "patch_refine.onnx")
+    for name in (*names, *extra):
         shutil.copy(REPO / "models" / name, folder / name)
     return folder
 

@@ -283,18 +283,25 @@ def _attack(name, family, setting, attrs=()):
 
 def test_frames_without_a_photo_prefer_patches_then_the_own_cascade():
     own = _attack("cascade zDC", "cascade", "paper", ("z", "D", "C"))
+    attacks_source = _attack("patches zDC+K", "patches", "release", ("z", "D", "C"))
     attacks = (
         own,
         _attack("interpolation", "interpolation", "paper"),
         _attack("cascade zD", "cascade", "paper", ("z", "D")),
-        _attack("patches zDC+K", "patches", "release", ("z", "D", "C")),
+        attacks_source,
         _attack("patches zD+K", "patches", "release", ("z", "D")),
         _attack("patches zD+K, colour of cascade zDC", "composite", "release"),
         _attack("patches zD+G", "geometry", "paper", ("z", "D")),
         types.SimpleNamespace(name="grey", family="grey", setting="paper", kind="reference"),
-    )
+        # The patch RefineNet over the first release attack: it goes before what it reads.
+        types.SimpleNamespace(
+            name="cascade zDC+K", family="patches", setting="release", kind="attack",
+            attrs=("z", "D", "C"), source=attacks_source,
+        ),
+    )  # fmt: skip
     names = [a.name for a in tour_mod.preference(attacks, registered=True)]
     assert names == [
+        "cascade zDC+K",
         "patches zDC+K",
         "patches zD+K",
         "patches zD+K, colour of cascade zDC",
@@ -516,13 +523,17 @@ def test_shipped_models_make_patch_frames_at_registered_cameras(tmp_path):
     )
     assert run.code == 0, run.err
     frames = json.loads(out.with_suffix(".json").read_text())["frames"]
-    assert frames[0]["attack"].startswith("patches") and frames[0]["leak"] > 0.1
-    # Between cameras no keypoints to paste: the paper setting's patches (inferred shapes)
-    # where the geometry head ships, else the variant's own cascade.
+    assert "+K" in frames[0]["attack"] and frames[0]["leak"] > 0.1  # the camera's own shapes
+    # Between cameras no keypoints to paste: the paper setting's patches (inferred shapes),
+    # through the patch RefineNet where it ships, where the geometry head ships; else the
+    # variant's own cascade.
     from sfmaudit.geometry import load_geometry_entry
+    from sfmaudit.patch_refine import load_patch_refine_entry
 
     inferred = load_geometry_entry(REPO / "models") is not None
-    assert frames[1]["attack"] == ("patches zDC+G" if inferred else "cascade zDC")
+    refined = load_patch_refine_entry(REPO / "models") is not None
+    want = ("cascade zDC+G" if refined else "patches zDC+G") if inferred else "cascade zDC"
+    assert frames[1]["attack"] == want
     # --show steady: that same attack at the registered frames too, their leak still scan's.
     run = run_cli(
         "tour",
