@@ -58,6 +58,16 @@ class PatchRefiner:
     def __init__(self, entry: PatchRefineEntry, threads: int = 1):
         self.entry = entry
         self.session = verified_session(entry.path, entry.sha256, threads, "patch refine model")
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        shapes = [i.shape for i in inputs] + [o.shape for o in outputs]
+        if (
+            [i.name for i in inputs] != ["x"]
+            or len(outputs) != 1
+            or any(len(s) != 4 for s in shapes)
+            or shapes[0][1] != 9
+            or shapes[1][1] != 3
+        ):
+            raise InputError(entry.path, f"shapes {shapes}: want input x 1x9xHxW, output 1x3xHxW")
 
     def __call__(self, base: np.ndarray, pasted: Pasted, colour: bool, true: bool) -> np.ndarray:
         """(H, W, 3) image in [0, 1]: the blend of `pasted` over `base`, corrected by the net."""

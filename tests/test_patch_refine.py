@@ -108,3 +108,26 @@ def test_a_tampered_patch_refine_net_is_one_line_and_exit_2(tmp_path):
     output = result.out + result.err
     assert result.code == 2 and "sha256" in output and "Traceback" not in output
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
+def test_a_patch_refine_entry_naming_another_net_is_one_line_and_exit_2(tmp_path):
+    import json
+
+    from sfmaudit.models import sha256_file
+
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models", models)
+    manifest = json.loads((models / "manifest.json").read_text())
+    manifest["patch_refine"] |= {
+        "file": "decoder.onnx",
+        "sha256": sha256_file(models / "decoder.onnx"),
+    }
+    (models / "manifest.json").write_text(json.dumps(manifest))
+    result = run_cli(
+        "scan", str(EXAMPLE), "--models", str(models), "--max-cameras", "1", "--size", "128",
+        "--no-reid", "-o", str(tmp_path / "r"),
+    )  # fmt: skip
+    output = result.out + result.err
+    assert result.code == 2 and "want input x 1x9xHxW" in output and "Traceback" not in output
+    assert not (tmp_path / "r").exists()
