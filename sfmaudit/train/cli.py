@@ -455,6 +455,7 @@ TRAIN_SETS_NOTE = "bsds500, imagenet_sample, sun_hays80, urban100 (single photos
 @click.option("--crop", default=192, show_default=True)
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--width", default=1.0, show_default=True, help="Channel multiplier.")
+@click.option("--hinge", default=0.0, show_default=True, help="Weight of losing to the cascade.")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--threads", default=2, show_default=True)
 @click.option("--eval-every", default=250, show_default=True)

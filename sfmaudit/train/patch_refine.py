@@ -120,8 +120,8 @@ def run_full(net: PatchRefineNet, x: np.ndarray) -> np.ndarray:
 
 
 def evaluate(net: PatchRefineNet, views: list[dict]) -> dict[str, float]:
-    """Mean SSIM (the scan's measure) of the blend and of the net, per setting, and of the
-    cascade images alone."""
+    """Mean SSIM (the scan's measure) of the blend and of the net, per setting, of the cascade
+    images alone, and the share of cameras where the net scores below the cascade it reads."""
     from ..scores import Target, score
 
     net.eval()
@@ -131,12 +131,15 @@ def evaluate(net: PatchRefineNet, views: list[dict]) -> dict[str, float]:
         for colour in (False, True):
             key = "zDC" if colour else "zD"
             base = v[BASES[colour]].astype(np.float32) / 255
-            sums.setdefault(f"cascade {key}", []).append(score(base, target).ssim)
+            cascade = score(base, target).ssim
+            sums.setdefault(f"cascade {key}", []).append(cascade)
             for true_shapes in (False, True):
                 x = inputs(v, colour, true_shapes)
                 name = f"{key}+{PASTES[true_shapes]}"
+                mine = score(run_full(net, x), target).ssim
                 sums.setdefault(f"patches {name}", []).append(score(_blend01(x), target).ssim)
-                sums.setdefault(f"net {name}", []).append(score(run_full(net, x), target).ssim)
+                sums.setdefault(f"net {name}", []).append(mine)
+                sums.setdefault(f"loses {name}", []).append(float(mine < cascade))
     net.train()
     return {k: float(np.mean(s)) for k, s in sums.items()}
 
@@ -158,6 +161,7 @@ class PatchRefineConfig:
     lr: float = 1e-3
     width: float = 1.0
     l1: float = 0.5
+    hinge: float = 0.0  # weight of `losing`: the crop's SSIM below its cascade image's
     seed: int = 0
     threads: int = 2
     eval_every: int = 250
@@ -190,6 +194,8 @@ def fit_patch_refine(
                 g["lr"] = cfg.lr * sched(step)
             pred = net(x)
             loss = ssim_loss(pred, y) + cfg.l1 * (pred - y).abs().mean()
+            if cfg.hinge:  # never lose to the cascade it reads: a penalty per crop where it does
+                loss = loss + cfg.hinge * losing(pred, x[:, :3], y)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -209,6 +215,16 @@ def fit_patch_refine(
                 torch.save(state, run_dir / "tmp.pt")
                 (run_dir / "tmp.pt").replace(last)
     return best or {}
+
+
+def losing(pred: torch.Tensor, base: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of how far each crop's SSIM falls below its cascade image's."""
+    gaps = [
+        ssim_loss(pred[i : i + 1], target[i : i + 1])
+        - ssim_loss(base[i : i + 1], target[i : i + 1]).detach()
+        for i in range(len(pred))
+    ]
+    return torch.stack(gaps).clamp_min(0).mean()
 
 
 def _gain(metrics: dict[str, float]) -> float:
