@@ -53,7 +53,7 @@ GALLERY = REPO / "docs" / "gallery"
 README = REPO / "README.md"
 START, END = "<!-- gallery:start -->", "<!-- gallery:end -->"
 GAP = 4  # white pixels between the panels of a strip
-MAX_BYTES = 1_500_000  # the gallery ships in the repository: keep it small
+MAX_BYTES = 2_000_000  # the gallery ships in the repository: keep it small (9 panels a strip)
 NETS = {"visib": "VisibNet", "coarse": "CoarseNet", "refine": "RefineNet"}
 
 
