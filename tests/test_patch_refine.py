@@ -95,22 +95,32 @@ def test_the_patch_refine_net_runs_in_the_release_and_the_paper_setting(tmp_path
     assert {"cascade zDC+G", "cascade zD+G"} <= names[1] and not any("+K" in n for n in names[1])
 
 
-@pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
-def test_a_tampered_patch_refine_net_is_one_line_and_exit_2(tmp_path):
-    models = tmp_path / "models"
-    shutil.copytree(REPO / "models", models)
-    with open(models / "patch_refine.onnx", "ab") as f:
-        f.write(b"\0")
+shipped = pytest.mark.skipif(
+    load_patch_refine_entry(REPO / "models") is None, reason="no patch RefineNet shipped"
+)
+
+
+def _refused(tmp_path, models, message: str) -> None:
+    """A scan with `models` stops in one line naming `message`, exit 2, and writes nothing."""
     result = run_cli(
         "scan", str(EXAMPLE), "--models", str(models), "--max-cameras", "1", "--size", "128",
         "--no-reid", "-o", str(tmp_path / "r"),
     )  # fmt: skip
     output = result.out + result.err
-    assert result.code == 2 and "sha256" in output and "Traceback" not in output
+    assert result.code == 2 and message in output and "Traceback" not in output
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
+@shipped
+def test_a_tampered_patch_refine_net_is_one_line_and_exit_2(tmp_path):
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models", models)
+    with open(models / "patch_refine.onnx", "ab") as f:
+        f.write(b"\0")
+    _refused(tmp_path, models, "sha256")
+
+
+@shipped
 def test_a_patch_refine_entry_naming_another_net_is_one_line_and_exit_2(tmp_path):
     import json
 
@@ -119,15 +129,7 @@ def test_a_patch_refine_entry_naming_another_net_is_one_line_and_exit_2(tmp_path
     models = tmp_path / "models"
     shutil.copytree(REPO / "models", models)
     manifest = json.loads((models / "manifest.json").read_text())
-    manifest["patch_refine"] |= {
-        "file": "decoder.onnx",
-        "sha256": sha256_file(models / "decoder.onnx"),
-    }
+    decoder = {"file": "decoder.onnx", "sha256": sha256_file(models / "decoder.onnx")}
+    manifest["patch_refine"] |= decoder
     (models / "manifest.json").write_text(json.dumps(manifest))
-    result = run_cli(
-        "scan", str(EXAMPLE), "--models", str(models), "--max-cameras", "1", "--size", "128",
-        "--no-reid", "-o", str(tmp_path / "r"),
-    )  # fmt: skip
-    output = result.out + result.err
-    assert result.code == 2 and "want input x 1x9xHxW" in output and "Traceback" not in output
-    assert not (tmp_path / "r").exists()
+    _refused(tmp_path, models, "want input x 1x9xHxW")
