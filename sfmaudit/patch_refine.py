@@ -71,27 +71,41 @@ class PatchRefiner:
 
     def __call__(self, base: np.ndarray, pasted: Pasted, colour: bool, true: bool) -> np.ndarray:
         """(H, W, 3) image in [0, 1]: the blend of `pasted` over `base`, corrected by the net."""
-        full = blend(base, pasted)
-        acc, weight = pasted
-        mean = acc / np.maximum(weight, 1e-6)[..., None]
-        cover = weight / (weight + PRIOR)
+        mean, cover = mean_and_cover(pasted)
         h, w = cover.shape
         scale = min(1.0, self.entry.size / min(h, w))
         small = (max(1, round(w * scale)), max(1, round(h * scale)))
         shrink = lambda a: cv2.resize(a.astype(np.float32), small, interpolation=cv2.INTER_AREA)  # noqa: E731
-        planes = [shrink(base) * 2 - 1, shrink(mean.clip(0, 1)) * 2 - 1, shrink(cover)[..., None]]
-        sh, sw = planes[-1].shape[:2]
-        planes.append(np.broadcast_to(np.float32([colour, true]), (sh, sw, 2)))
-        x = np.concatenate(planes, -1).transpose(2, 0, 1)[None]
+        x = net_input(shrink(base), shrink(mean), shrink(cover), colour, true)
+        sh, sw = x.shape[1:]
         m = self.entry.size_multiple
-        x = np.pad(x, ((0, 0), (0, 0), (0, -sh % m), (0, -sw % m)), mode="edge")
-        out = self.session.run(None, {"x": np.ascontiguousarray(x, np.float32)})[0]
+        x = np.pad(x[None], ((0, 0), (0, 0), (0, -sh % m), (0, -sw % m)), mode="edge")
+        out = self.session.run(None, {"x": x})[0]
         net = (out[0, :, :sh, :sw].transpose(1, 2, 0) + 1) / 2
-        start = ((planes[2] * planes[1] + (1 - planes[2]) * planes[0]) + 1) / 2
         if scale == 1.0:
             return np.clip(net, 0, 1).astype(np.float32)
-        delta = cv2.resize((net - start).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-        return np.clip(full + delta, 0, 1).astype(np.float32)
+        start = ((x[0, 6] * x[0, 3:6] + (1 - x[0, 6]) * x[0, :3]).transpose(1, 2, 0) + 1) / 2
+        delta = cv2.resize((net - start[:sh, :sw]).astype(np.float32), (w, h))
+        return np.clip(blend(base, pasted) + delta, 0, 1).astype(np.float32)
+
+
+def mean_and_cover(pasted: Pasted) -> tuple[np.ndarray, np.ndarray]:
+    """The pasted patches' mean colour (in [0, 1]) and their weight against the base in
+    `patches.blend`, w / (w + PRIOR): what the net reads of them."""
+    acc, weight = pasted
+    mean = acc / np.maximum(weight, 1e-6)[..., None]
+    return mean.clip(0, 1), weight / (weight + PRIOR)
+
+
+def net_input(
+    base: np.ndarray, mean: np.ndarray, cover: np.ndarray, colour: bool, true: bool
+) -> np.ndarray:
+    """(9, H, W) float32 input of the net: base and patch mean (H, W, 3 in [0, 1]) to [-1, 1],
+    coverage (H, W), and the colour-shipped and true-shapes flags as planes."""
+    h, w = cover.shape
+    flags = np.broadcast_to(np.float32([colour, true]), (h, w, 2))
+    planes = [base * 2 - 1, mean * 2 - 1, cover[..., None], flags]
+    return np.concatenate(planes, -1, dtype=np.float32).transpose(2, 0, 1).copy()
 
 
 _OPEN: dict[tuple, PatchRefiner] = {}  # one session per process

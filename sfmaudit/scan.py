@@ -264,15 +264,15 @@ def _full_size(
     """The reconstruction, the photo and the best flat guess at the scan's size, RGB u8."""
     if result.image is None:
         return {}
-    full = {"recon": _u8(result.image)}
+    full = {"recon": to_u8(result.image)}
     if photo is not None:
-        full["photo"] = _u8(photo)
+        full["photo"] = to_u8(photo)
     if result.reference is not None and photo is not None:
         flat = colour if result.reference.best == "mean colour" and colour is not None else GREY
-        full["reference"] = _u8(np.full(photo.shape, flat, np.float32))
+        full["reference"] = to_u8(np.full(photo.shape, flat, np.float32))
     return full
 
 
-def _u8(image: np.ndarray) -> np.ndarray:
+def to_u8(image: np.ndarray) -> np.ndarray:
     """An image in [0, 1] as RGB u8."""
-    return np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)
+    return np.clip(np.asarray(image) * 255 + 0.5, 0, 255).astype(np.uint8)

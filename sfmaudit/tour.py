@@ -41,7 +41,7 @@ from .attack import VISIBILITY_MODES, Attack, ViewContext
 from .errors import InputError
 from .path import BETWEEN, MAX_FRAMES, ORBIT_FRAMES, PATHS, camera_path, orbit_path
 from .plan import Gate, ScanOptions, ScanPlan, Variant, build_plan
-from .scan import load_view_photo, run_attacks
+from .scan import load_view_photo, run_attacks, to_u8
 from .scores import Target
 from .strip import StripSpec
 from .viewpoints import View
@@ -129,7 +129,7 @@ def make_frame(plan: ScanPlan, view: View, size: int, show: str = "best") -> Fra
     _dominate(plan.variants, panels)
     centre = view.describe()["centre"]
     camera = view.name if view.kind == "registered" else None
-    shown = None if photo is None else _u8(photo)
+    shown = None if photo is None else to_u8(photo)
     return Frame(view.index, view.kind, camera, centre, panels, shown, time.perf_counter() - start)
 
 
@@ -154,7 +154,7 @@ def _panel(
             best = max(
                 (c for c in result.candidates if c.kind == "attack"), key=lambda c: c.scores.ssim
             )
-            return Panel(variant.label, _u8(ctx.image_of(best.name)), best.name, leak)
+            return Panel(variant.label, to_u8(ctx.image_of(best.name)), best.name, leak)
     by_name = {a.name: a for a in variant.attacks}
     registered = view.image_id is not None and show == "best"
     if show == "steady" and view.image_id is not None:
@@ -167,7 +167,7 @@ def _panel(
     for attack in preference(variant.attacks, registered):
         image = _run(ctx, attack, by_name)  # made already where the photo was scored
         if image is not None:
-            return Panel(variant.label, _u8(image), attack.name, leak)
+            return Panel(variant.label, to_u8(image), attack.name, leak)
     raise AssertionError("the variant's own attack always gives an image")
 
 
@@ -226,11 +226,6 @@ def _run(ctx: ViewContext, attack: Attack, by_name: dict[str, Attack]) -> np.nda
             _run(ctx, by_name[name], by_name)
     ctx.run(attack)
     return ctx.image_of(attack.name)
-
-
-def _u8(image: np.ndarray) -> np.ndarray:
-    """An image in [0, 1] as RGB u8."""
-    return np.clip(np.asarray(image) * 255 + 0.5, 0, 255).astype(np.uint8)
 
 
 # ---------------------------------------------------------------- many frames

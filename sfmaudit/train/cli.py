@@ -382,8 +382,6 @@ def keypoints(cache_dir: Path, folders, max_features: int, per_photo: int, seed:
 @click.option("--seed", default=0, show_default=True)
 def patchdata(cache_dir: Path, out_dir: Path, scenes: str | None, size: int, seed: int) -> None:
     """The patch RefineNet's inputs at every camera of the scenes built with --keep-project."""
-    import json
-
     from .patchdata import write_scene
 
     names = _names(scenes) or tuple(

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..patch_refine import net_input
 from .losses import ssim_loss
 from .nets import SIZE_MULTIPLE
 
@@ -65,14 +66,12 @@ class PatchRefineNet(nn.Module):
 
 
 def inputs(view: dict, colour: bool, true_shapes: bool) -> np.ndarray:
-    """(9, H, W) float32 net input of one camera's arrays."""
+    """(9, H, W) float32 net input of one camera's arrays (as scanning lays it out)."""
     tag = PASTES[true_shapes]
-    base = view[BASES[colour]].astype(np.float32) / 127.5 - 1
-    mean = view[f"mean_{tag}"].astype(np.float32) / 127.5 - 1
-    cover = view[f"cover_{tag}"].astype(np.float32)[..., None] / 255
-    h, w = cover.shape[:2]
-    flags = np.broadcast_to(np.float32([colour, true_shapes]), (h, w, 2))
-    return np.concatenate([base, mean, cover, flags], -1).transpose(2, 0, 1).copy()
+    base = view[BASES[colour]].astype(np.float32) / 255
+    mean = view[f"mean_{tag}"].astype(np.float32) / 255
+    cover = view[f"cover_{tag}"].astype(np.float32) / 255
+    return net_input(base, mean, cover, colour, true_shapes)
 
 
 def load_views(root: Path, scenes: list[str]) -> list[dict]:

@@ -20,9 +20,10 @@ from ..api import variant_specs
 from ..attack import ViewContext
 from ..gate import Gate
 from ..geometry import open_geometry
-from ..patches import PRIOR, Pasted, paste
+from ..patch_refine import mean_and_cover
+from ..patches import Pasted, paste
 from ..plan import ScanOptions, build_plan
-from ..scan import run_attacks, view_photo
+from ..scan import run_attacks, to_u8, view_photo
 from ..sfmmap import load_map
 from ..source import open_source
 
@@ -30,16 +31,10 @@ FORMAT = 1
 PASTES = ("G", "K")  # inferred shapes (paper setting), true shapes (release setting)
 
 
-def to_u8(image: np.ndarray) -> np.ndarray:
-    """An image in [0, 1] as u8."""
-    return np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)
-
-
-def mean_and_cover(pasted: Pasted) -> tuple[np.ndarray, np.ndarray]:
+def u8_mean_and_cover(pasted: Pasted) -> tuple[np.ndarray, np.ndarray]:
     """The pasted patches' mean colour and their blend weight against the base, both u8."""
-    acc, weight = pasted
-    mean = acc / np.maximum(weight, 1e-6)[..., None]
-    return to_u8(mean), to_u8(weight / (weight + PRIOR))
+    mean, cover = mean_and_cover(pasted)
+    return to_u8(mean), to_u8(cover)
 
 
 def scene_views(
@@ -73,7 +68,7 @@ def scene_views(
         out = {"photo": to_u8(photo.image), "base_zD": to_u8(ctx.images["cascade zD"])}
         out["base_zDC"] = to_u8(ctx.images["cascade zDC"])
         for tag, pasted in zip(PASTES, (inferred, true), strict=True):
-            out[f"mean_{tag}"], out[f"cover_{tag}"] = mean_and_cover(pasted)
+            out[f"mean_{tag}"], out[f"cover_{tag}"] = u8_mean_and_cover(pasted)
         scores = {name: s.ssim for name, s in ctx.scores.items()}
         yield {"name": view.name, "arrays": out, "ssim": scores}
 
