@@ -27,7 +27,7 @@ from .errors import InputError
 from .interpolate import interpolate_colours
 from .keypoints import CameraKeypoints
 from .leak import GREY  # the flat guess of an attacker who knows nothing of the appearance
-from .render import Crop, FeatureMap, render
+from .render import Crop, FeatureMap, render, with_own_descriptors
 from .scores import Scores, Target, score
 from .sfmmap import SfmMap
 from .viewpoints import View
@@ -105,9 +105,8 @@ class ViewContext:
         """The variant's points projected into the view at feature-map side `side`."""
         if side not in self._renders:
             start = time.perf_counter()
-            self._renders[side] = render(
-                self.sfm, self.view.camera, self.view.cam_from_world, self.view.crop(side)
-            )
+            fm = render(self.sfm, self.view.camera, self.view.cam_from_world, self.view.crop(side))
+            self._renders[side] = with_own_descriptors(fm, self.sfm, self.view.image_id)
             self.timings["render_s"] = self.timings.get("render_s", 0.0) + (
                 time.perf_counter() - start
             )

@@ -174,15 +174,16 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     found = _observed(sfm, ctx.view.image_id)
     if found is None:
         found = _projected(ctx)
-    points, xy = found
+    points, xy, descriptors = found
     if len(points) <= attack.head.entry.neighbours:
         return None
-    descriptors = np.ascontiguousarray(sfm.descriptors[points])
     return CameraKeypoints(xy, attack.head.frames(xy, descriptors), descriptors)
 
 
-def _observed(sfm, image_id: int | None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(point indices, observed positions) of a registered image's observations, or None."""
+def _observed(sfm, image_id: int | None) -> tuple[np.ndarray, ...] | None:
+    """(point indices, observed positions, descriptors) of a registered image's observations,
+    or None. Each observation's own descriptor where the release ships it (it was computed
+    on this very image), else its point's."""
     image = sfm.images.get(image_id) if image_id is not None else None
     if image is None or image.points2D_xy is None:
         return None
@@ -190,17 +191,25 @@ def _observed(sfm, image_id: int | None) -> tuple[np.ndarray, np.ndarray] | None
     if not len(elements):
         return None
     points = np.asarray(sfm.element_point)[elements]
-    xy = np.asarray(image.points2D_xy, np.float64)[np.asarray(sfm.track_point2D_idxs)[elements]]
-    return points, xy
+    idx = np.asarray(sfm.track_point2D_idxs)[elements]
+    xy = np.asarray(image.points2D_xy, np.float64)[idx]
+    descriptors = np.array(sfm.descriptors[points])
+    own = None if sfm.own_descriptors is None else sfm.own_descriptors.read(image_id, idx)
+    if own is not None:
+        shipped = own.any(1)  # a zeroed row is one the release did not ship
+        descriptors[shipped] = own[shipped]
+    return points, xy, descriptors
 
 
-def _projected(ctx) -> tuple[np.ndarray, np.ndarray]:
-    """(point indices, projections) of the points a view shows at the report's size."""
+def _projected(ctx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(point indices, projections, descriptors) of the points a view shows at the report's
+    size."""
     fm = ctx.rendered(ctx.size)
     keep = visib_sparse(fm) & fm.valid
     points = np.unique(fm.point_index[keep])
     index, uv, _ = project(ctx.sfm.xyz[points], ctx.view.camera, ctx.view.cam_from_world)
-    return points[index], np.asarray(uv, np.float64)
+    points = points[index]
+    return points, np.asarray(uv, np.float64), np.ascontiguousarray(ctx.sfm.descriptors[points])
 
 
 def inferred_attacks(ctx) -> list:

@@ -235,6 +235,25 @@ class ArrayKeypoints:
         return found.observed(sfm, image_id) if found and self.observed_only else found
 
 
+@dataclass(frozen=True)
+class OwnDescriptors:
+    """Each image's own observations' descriptors, as the feature store ships them (with or
+    without keypoint shapes): what a release that keeps one descriptor per observation leaks
+    beyond `SfmMap.descriptors` (one per point, from one element of its track)."""
+
+    store: FeatureStore
+    db_ids: dict[int, int]  # map image_id -> store id, where the rows are the model's keypoints
+
+    def read(self, image_id: int, point2D_idxs: np.ndarray) -> np.ndarray | None:
+        """(E, 128) u8 descriptors of `image_id`'s keypoints `point2D_idxs` (zero rows where
+        the release zeroed them), or None when the store does not serve this image."""
+        db_id = self.db_ids.get(image_id)
+        if db_id is None or not len(point2D_idxs):
+            return None
+        ids = np.full(len(point2D_idxs), db_id, np.int64)
+        return self.store.element_descriptors(ids, np.asarray(point2D_idxs, np.int64))
+
+
 NEAR_PX = 2.0  # an unaligned keypoint is an observation's if it lies this close to one
 
 

@@ -2,8 +2,9 @@
 
 `patches zD+G` (and `+K`) blend decoded patches over the cascade's image by a fixed rule. The
 patch RefineNet (`models/patch_refine.onnx`, trained by `sfmaudit.train.patch_refine`) sees
-the cascade image, the patches' mean and coverage, and whether colour and true shapes are
-there, and predicts the photo as a residual over that blend. It runs at its training
+the cascade image, the patches' mean and coverage, whether colour and true shapes are there,
+and the colourless cascade's image (a subset attack's, so that reading colour too need never
+lose to it), and predicts the photo as a residual over that blend. It runs at its training
 resolution (short side `size`); its correction is upsampled onto the full-size blend, so the
 patches' detail at the report's size is kept.
 """
@@ -21,6 +22,7 @@ from .models import default_models_dir, file_and_sha, manifest_object, verified_
 from .patches import PRIOR, Pasted, PatchAttack, blend
 
 PATCH_REFINE_KEY = "patch_refine"
+CHANNELS = 12  # base RGB, patch mean RGB, coverage, colour shipped, shapes true, subset RGB
 
 
 @dataclass(frozen=True)
@@ -64,19 +66,30 @@ class PatchRefiner:
             [i.name for i in inputs] != ["x"]
             or len(outputs) != 1
             or any(len(s) != 4 for s in shapes)
-            or shapes[0][1] != 9
+            or shapes[0][1] != CHANNELS
             or shapes[1][1] != 3
         ):
-            raise InputError(entry.path, f"shapes {shapes}: want input x 1x9xHxW, output 1x3xHxW")
+            raise InputError(
+                entry.path, f"shapes {shapes}: want input x 1x{CHANNELS}xHxW, output 1x3xHxW"
+            )
 
-    def __call__(self, base: np.ndarray, pasted: Pasted, colour: bool, true: bool) -> np.ndarray:
-        """(H, W, 3) image in [0, 1]: the blend of `pasted` over `base`, corrected by the net."""
+    def __call__(
+        self,
+        base: np.ndarray,
+        pasted: Pasted,
+        colour: bool,
+        true: bool,
+        subset: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(H, W, 3) image in [0, 1]: the blend of `pasted` over `base`, corrected by the net,
+        which also reads `subset` (the colourless cascade's image; `base` where there is none)."""
         mean, cover = mean_and_cover(pasted)
         h, w = cover.shape
         scale = min(1.0, self.entry.size / min(h, w))
         small = (max(1, round(w * scale)), max(1, round(h * scale)))
         shrink = lambda a: cv2.resize(a.astype(np.float32), small, interpolation=cv2.INTER_AREA)  # noqa: E731
-        x = net_input(shrink(base), shrink(mean), shrink(cover), colour, true)
+        subset = base if subset is None else subset
+        x = net_input(shrink(base), shrink(mean), shrink(cover), colour, true, shrink(subset))
         sh, sw = x.shape[1:]
         m = self.entry.size_multiple
         x = np.pad(x[None], ((0, 0), (0, 0), (0, -sh % m), (0, -sw % m)), mode="edge")
@@ -98,13 +111,19 @@ def mean_and_cover(pasted: Pasted) -> tuple[np.ndarray, np.ndarray]:
 
 
 def net_input(
-    base: np.ndarray, mean: np.ndarray, cover: np.ndarray, colour: bool, true: bool
+    base: np.ndarray,
+    mean: np.ndarray,
+    cover: np.ndarray,
+    colour: bool,
+    true: bool,
+    subset: np.ndarray,
 ) -> np.ndarray:
-    """(9, H, W) float32 input of the net: base and patch mean (H, W, 3 in [0, 1]) to [-1, 1],
-    coverage (H, W), and the colour-shipped and true-shapes flags as planes."""
+    """(12, H, W) float32 input of the net: base and patch mean (H, W, 3 in [0, 1]) to [-1, 1],
+    coverage (H, W), the colour-shipped and true-shapes flags as planes, and the subset
+    cascade's image (H, W, 3 in [0, 1]) to [-1, 1]."""
     h, w = cover.shape
     flags = np.broadcast_to(np.float32([colour, true]), (h, w, 2))
-    planes = [base * 2 - 1, mean * 2 - 1, cover[..., None], flags]
+    planes = [base * 2 - 1, mean * 2 - 1, cover[..., None], flags, subset * 2 - 1]
     return np.concatenate(planes, -1, dtype=np.float32).transpose(2, 0, 1).copy()
 
 
@@ -124,10 +143,12 @@ def open_patch_refine(models_dir: Path | None, threads: int) -> PatchRefiner | N
 
 @dataclass(frozen=True)
 class PatchRefineAttack:
-    """The patch RefineNet over `source`'s blend (its patches, its cascade base)."""
+    """The patch RefineNet over `source`'s blend (its patches, its cascade base); `subset`
+    names the colourless cascade it also reads (None: none ran, or no colour is read)."""
 
     source: PatchAttack
     net: PatchRefiner = field(compare=False, hash=False)
+    subset: str | None = None
     kind: str = "attack"
     stage: str = "patch_refine_s"
 
@@ -154,7 +175,7 @@ class PatchRefineAttack:
     @property
     def key(self) -> tuple:
         """What decides its output: its patches' attack and the net."""
-        return ("patch_refine", self.source.key, self.net.entry.sha256)
+        return ("patch_refine", self.source.key, self.subset, self.net.entry.sha256)
 
     def models(self) -> list[dict]:
         """Its patches' models and the net."""
@@ -170,12 +191,18 @@ class PatchRefineAttack:
         if pasted is None:
             return None
         base = self.source.base_image(ctx)
+        subset = None if self.subset is None else ctx.image_of(self.subset)
         colour, true = "C" in self.source.attrs, self.source.setting == "release"
-        return self.net(base, pasted, colour, true)
+        return self.net(base, pasted, colour, true, subset)
 
 
 def patch_refine_attacks(ctx) -> list:
     """The net over each planned patch attack that pastes on a cascade, when installed."""
     sources = [a for a in ctx.planned if isinstance(a, PatchAttack) and a.base is not None]
     net = open_patch_refine(ctx.models_dir, max(1, ctx.threads)) if sources else None
-    return [] if net is None else [PatchRefineAttack(s, net) for s in sources]
+    if net is None:
+        return []
+    ran = [a for a in (ctx.main, *ctx.subsets) if getattr(a, "cascade", None) is not None]
+    cascades = {a.attrs: a.name for a in ran}
+    colourless = lambda s: cascades.get(tuple(x for x in s.attrs if x != "C"))  # noqa: E731
+    return [PatchRefineAttack(s, net, colourless(s) if "C" in s.attrs else None) for s in sources]

@@ -488,6 +488,28 @@ def render(
     return out
 
 
+def with_own_descriptors(fm: FeatureMap, sfm: SfmMap, image_id: int | None) -> FeatureMap:
+    """`fm` with each point that registered image `image_id` observes holding that observation's
+    own descriptor (computed on this very image) where the map ships it, not its point's one."""
+    own = sfm.own_descriptors
+    if fm.sift is None or own is None or image_id is None:
+        return fm
+    elements = np.flatnonzero(np.asarray(sfm.track_image_ids) == image_id)
+    rows = own.read(image_id, np.asarray(sfm.track_point2D_idxs)[elements])
+    if rows is None:
+        return fm
+    shipped = rows.any(1)  # a zeroed row is one the release did not ship
+    points = np.asarray(sfm.element_point)[elements][shipped]
+    order = np.argsort(points, kind="stable")
+    flat = fm.point_index.ravel()
+    pixels = np.flatnonzero(flat >= 0)
+    at = np.searchsorted(points[order], flat[pixels]).clip(0, max(len(points) - 1, 0))
+    hit = points[order][at] == flat[pixels] if len(points) else np.zeros(len(pixels), bool)
+    sift = fm.sift.reshape(-1, fm.sift.shape[-1]).copy()
+    sift[pixels[hit]] = rows[shipped][order[at[hit]]]
+    return replace(fm, sift=sift.reshape(fm.sift.shape))
+
+
 def _drop_pages(sfm: SfmMap) -> None:
     """Release the pages a view read of a spilled map: each row read at random maps its
     64 KiB neighbourhood, so a few views would otherwise hold most of the map again."""

@@ -17,7 +17,7 @@ from .colmap_io import ColmapModel, PointArrays, check_tracks
 from .consistency import ORDER, KeypointCheck, check_notes, check_store
 from .errors import InputError, shorten
 from .features import FeatureStore, as_store, source_store
-from .keypoints import ArrayKeypoints, StoreKeypoints, store_keypoints
+from .keypoints import ArrayKeypoints, OwnDescriptors, StoreKeypoints, store_keypoints
 from .spill import chunks, frozen, read_into, release, spilled, write_at
 
 if TYPE_CHECKING:
@@ -69,6 +69,8 @@ class SfmMap:
     descriptors_unread: bool = False
     # Whether each image's stored keypoints are the model's (consistency.py), by image id.
     keypoint_checks: Mapping[int, KeypointCheck] = field(default_factory=dict)
+    # Each image's own observations' descriptors (kept when shapes are stripped), or None.
+    own_descriptors: OwnDescriptors | None = None
 
     @property
     def num_points(self) -> int:
@@ -437,7 +439,7 @@ def build_map(
     check_tracks(model.path("points3D"), points, model.images)
     images = _images(model)
     notes = []
-    descriptors = keypoints = None
+    descriptors = keypoints = own = None
     checks: dict[int, KeypointCheck] = {}
     store = source_store(source)
     if store is None:
@@ -462,6 +464,8 @@ def build_map(
         else:
             notes += check_notes(checks, images)
             keypoints = store_keypoints(store, {i: im.name for i, im in usable.items()}, checks)
+            aligned = {i: ids[im.name] for i, im in usable.items() if im.name in ids}
+            own = OwnDescriptors(store, {i: d for i, d in aligned.items() if i not in misordered})
     rgb = points.rgb if _has_colour(points.rgb) else None
     if rgb is None:
         notes.append("all points share one colour: the map carries no colour")
@@ -481,6 +485,7 @@ def build_map(
         keypoints=keypoints,
         descriptors_unread=descriptors is not None and not read_descriptors,
         keypoint_checks=checks,
+        own_descriptors=own if read_descriptors else None,
     )
 
 

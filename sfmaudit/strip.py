@@ -69,7 +69,7 @@ class DropAttribute:
         if "C" in self.removes:
             out = replace(out, rgb=None)
         if "D" in self.removes:
-            out = replace(out, descriptors=None)
+            out = replace(out, descriptors=None, own_descriptors=None)
         if "K" in self.removes:
             out = replace(out, keypoints=None)
         return out

@@ -8,18 +8,23 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import EXAMPLE, REPO, run_cli, run_summary
+from conftest import EXAMPLE, REPO, load, run_cli, run_summary, scan_plan
 
 from sfmaudit.geometry import load_geometry_entry
 from sfmaudit.patch_refine import PatchRefineEntry, PatchRefiner, load_patch_refine_entry
 from sfmaudit.patches import blend
 from sfmaudit.scores import Target, score
+from sfmaudit.strip import StripSpec
 from sfmaudit.train.patch_refine import (
     CHANNELS,
+    OLD_CHANNELS,
     PatchRefineNet,
     _blend01,
+    colourless,
     export_patch_refine,
     inputs,
+    losing,
+    widened,
 )
 from sfmaudit.train.patchdata import scene_views
 
@@ -37,11 +42,60 @@ def _pasted(h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 def test_an_untrained_patch_refine_net_returns_the_blend_it_starts_from():
     x = np.random.default_rng(0).uniform(-0.9, 0.9, (2, CHANNELS, 64, 128)).astype(np.float32)
-    x[:, 6:] = (x[:, 6:] + 0.9) / 1.8
+    x[:, 6:9] = (x[:, 6:9] + 0.9) / 1.8
     with torch.no_grad():
         out = PatchRefineNet(width=0.1)(torch.from_numpy(x)).numpy()
     want = np.stack([_blend01(v) for v in x]).transpose(0, 3, 1, 2) * 2 - 1
     assert np.abs(out - want).max() < 1e-5
+
+
+def test_a_net_from_before_the_subset_input_resumes_as_the_same_function():
+    torch.manual_seed(0)
+    net = PatchRefineNet(width=0.1).eval()
+    torch.nn.init.normal_(net.head.weight, std=0.1)  # a trained net: not the blend
+    state = net.state_dict()
+    old = state | {"stem.0.weight": state["stem.0.weight"][:, :OLD_CHANNELS].clone()}
+    grown = PatchRefineNet(width=0.1).eval()
+    grown.load_state_dict(widened(old))
+    x = torch.rand(1, CHANNELS, 64, 64) * 2 - 1
+    y = x.clone()
+    y[:, OLD_CHANNELS:] = torch.rand(1, CHANNELS - OLD_CHANNELS, 64, 64)  # another subset image
+    with torch.no_grad():
+        torch.nn.init.zeros_(net.stem[0].weight[:, OLD_CHANNELS:])
+        assert torch.allclose(grown(x), net(x), atol=1e-6)
+        assert torch.allclose(grown(y), grown(x), atol=1e-6)  # it reads no subset image yet
+
+
+def test_the_colourless_inputs_put_the_subset_image_in_the_base_and_drop_the_flag():
+    x = torch.rand(2, CHANNELS, 8, 8)
+    x[:, 7] = 1
+    out = colourless(x)
+    assert torch.equal(out[:, :3], x[:, 9:12]) and (out[:, 7] == 0).all()
+    assert torch.equal(out[:, 3:7], x[:, 3:7]) and torch.equal(out[:, 8:], x[:, 8:])
+
+
+def test_the_hinge_is_zero_only_where_no_attack_reading_less_scores_higher():
+    target = torch.rand(2, 3, 32, 32) * 2 - 1
+    noise = torch.rand(2, 3, 32, 32) * 2 - 1
+    assert float(losing(target.clone(), [noise, noise], target)) == 0
+    assert float(losing(noise, [noise, target], target)) > 0.5
+
+
+@pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
+def test_the_net_over_colour_patches_also_reads_the_colourless_cascade():
+    sfm = load(EXAMPLE)
+    specs = [None, StripSpec.parse(["keypoints"])]
+    plan, _ = scan_plan(sfm, specs, models_dir=REPO / "models", max_cameras=1, reid=False)
+    nets = [
+        {a.name: a.subset for a in v.attacks if type(a).__name__ == "PatchRefineAttack"}
+        for v in plan.variants
+    ]
+    assert {"cascade zDC+K", "cascade zD+K"} <= set(nets[0])
+    assert {"cascade zDC+G", "cascade zD+G"} == set(nets[1])
+    for found in nets:
+        assert all(subset == ("cascade zD" if "zDC" in n else None) for n, subset in found.items())
+    alone, _ = scan_plan(sfm, specs[1:], models_dir=REPO / "models", max_cameras=1, subsets=False)
+    assert all(getattr(a, "subset", None) is None for a in alone.variants[0].attacks)
 
 
 @pytest.fixture(scope="module")
@@ -132,4 +186,4 @@ def test_a_patch_refine_entry_naming_another_net_is_one_line_and_exit_2(tmp_path
     decoder = {"file": "decoder.onnx", "sha256": sha256_file(models / "decoder.onnx")}
     manifest["patch_refine"] |= decoder
     (models / "manifest.json").write_text(json.dumps(manifest))
-    _refused(tmp_path, models, "want input x 1x9xHxW")
+    _refused(tmp_path, models, "want input x 1x12xHxW")

@@ -251,6 +251,66 @@ def test_strip_keypoints_writes_positions_and_observed_descriptors_only(tmp_path
     assert len(sfm.keypoints.read(sfm, image_id)) > len(observed)  # the original shipped more
 
 
+def _own_rows(sfm, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """The image's observed keypoint indices and the database's descriptors at them."""
+    idx = sfm.track_point2D_idxs[sfm.track_image_ids == image_id]
+    db_id = sfm.keypoints.db_ids[image_id]
+    table = dict(db.iter_descriptors(sfm.source.database, [db_id]))[db_id]
+    return idx, table[idx]
+
+
+def test_own_descriptors_survive_strip_keypoints_in_memory_and_in_the_written_release(tmp_path):
+    from sfmaudit.strip import write_stripped
+
+    sfm = load(EXAMPLE)
+    image_id = next(iter(sfm.images))
+    idx, want = _own_rows(sfm, image_id)
+    assert np.array_equal(sfm.own_descriptors.read(image_id, idx), want)
+    stripped = strip(sfm, StripSpec.parse(["keypoints"]))
+    assert stripped.keypoints is None  # no shapes, but each observation's own descriptor
+    assert np.array_equal(stripped.own_descriptors.read(image_id, idx), want)
+    write_stripped(sfm, StripSpec.parse(["keypoints"]), tmp_path / "release")
+    shipped = load(tmp_path / "release")
+    assert shipped.keypoints is None
+    assert np.array_equal(shipped.own_descriptors.read(image_id, idx), want)
+    assert strip(sfm, StripSpec.parse(["sift"])).own_descriptors is None
+
+
+def test_paper_setting_guesses_shapes_for_each_observations_own_descriptor():
+    from sfmaudit.geometry import _observed
+
+    sfm = strip(load(EXAMPLE), StripSpec.parse(["keypoints"]))
+    image_id = next(iter(sfm.images))
+    points, _, descriptors = _observed(sfm, image_id)
+    _, want = _own_rows(load(EXAMPLE), image_id)
+    assert np.array_equal(descriptors, want)
+    # A point seen by several cameras holds one descriptor; the camera's own differ from it.
+    assert (descriptors != sfm.descriptors[points]).any(1).mean() > 0.3
+    _, _, per_point = _observed(replace(sfm, own_descriptors=None), image_id)
+    assert np.array_equal(per_point, sfm.descriptors[points])
+
+
+def test_a_registered_cameras_feature_map_holds_its_own_observations_descriptors():
+    from sfmaudit.render import render_image, with_own_descriptors
+
+    sfm = strip(load(EXAMPLE), StripSpec.parse(["keypoints"]))
+    image_id = next(iter(sfm.images))
+    plain = render_image(sfm, image_id, 128)
+    fm = with_own_descriptors(plain, sfm, image_id)
+    _, want = _own_rows(load(EXAMPLE), image_id)
+    points = sfm.element_point[sfm.track_image_ids == image_id]
+    seen = fm.point_index[fm.valid]
+    observed = np.isin(seen, points)
+    assert observed.mean() > 0.1  # a room's camera observes a fifth of the points it shows
+    rows = fm.sift[fm.valid][observed]
+    # One of the point's observations in this image (a point may be observed twice in one).
+    own = [(want[points == p] == r).all(1).any() for p, r in zip(seen[observed], rows, strict=True)]
+    assert all(own)
+    # Points the camera did not observe keep their point's descriptor.
+    assert np.array_equal(fm.sift[fm.valid][~observed], plain.sift[plain.valid][~observed])
+    assert with_own_descriptors(plain, sfm, None) is plain
+
+
 @pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
 def test_compare_runs_the_release_setting_and_strip_keypoints_removes_it(tmp_path):
     out = tmp_path / "c"

@@ -2,10 +2,11 @@
 
 `patches zD+G` blends decoded patches over the cascade's image by a fixed rule; the cascade
 never sees the patches. This net does: given the cascade image, the pasted patches' mean and
-coverage, and flags (colour shipped; shapes true or inferred), it predicts the photo as a
-residual over that blend, its last conv zeroed so that training starts exactly at the blend
-(it begins no weaker than the attack it extends). Trained on `train patchdata` arrays with
-1 - SSIM (what the audit gates on) plus L1.
+coverage, flags (colour shipped; shapes true or inferred) and the colourless cascade's image,
+it predicts the photo as a residual over that blend, its last conv zeroed so that training
+starts exactly at the blend (it begins no weaker than the attack it extends). Trained on
+`train patchdata` arrays with 1 - SSIM (what the audit gates on) plus L1, and optionally a
+hinge where a crop scores below what the attacks reading fewer attributes reach.
 """
 
 from __future__ import annotations
@@ -20,11 +21,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..patch_refine import net_input
+from ..patch_refine import CHANNELS, net_input
 from .losses import ssim_loss
 from .nets import SIZE_MULTIPLE
 
-CHANNELS = 9  # base RGB, patch mean RGB, coverage, colour shipped, shapes true
+OLD_CHANNELS = 9  # the first nets read no subset image: their stem is widened with zeros
+NO_SUBSET = 0.15  # share of colour samples without the colourless cascade (`--no-subsets`)
 WIDTHS = (16, 32, 48, 64, 96, 128, 128)  # full resolution down to 1/64
 BASES = {False: "base_zD", True: "base_zDC"}
 PASTES = {False: "G", True: "K"}
@@ -52,7 +54,7 @@ class PatchRefineNet(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 9, H, W) -> (B, 3, H, W) image in [-1, 1]; H, W multiples of 64."""
+        """(B, 12, H, W) -> (B, 3, H, W) image in [-1, 1]; H, W multiples of 64."""
         base, mean, cover = x[:, :3], x[:, 3:6], x[:, 6:7]
         start = (cover * mean + (1 - cover) * base).clamp(-0.99, 0.99)
         feats = [self.stem(x)]
@@ -65,13 +67,23 @@ class PatchRefineNet(nn.Module):
         return torch.tanh(self.head(y) + 0.5 * torch.log((1 + start) / (1 - start)))
 
 
-def inputs(view: dict, colour: bool, true_shapes: bool) -> np.ndarray:
-    """(9, H, W) float32 net input of one camera's arrays (as scanning lays it out)."""
+def inputs(view: dict, colour: bool, true_shapes: bool, subset: bool = True) -> np.ndarray:
+    """(12, H, W) float32 net input of one camera's arrays (as scanning lays it out);
+    `subset=False`: as a scan without the colourless cascade gives it (its own base)."""
     tag = PASTES[true_shapes]
     base = view[BASES[colour]].astype(np.float32) / 255
     mean = view[f"mean_{tag}"].astype(np.float32) / 255
     cover = view[f"cover_{tag}"].astype(np.float32) / 255
-    return net_input(base, mean, cover, colour, true_shapes)
+    less = view[BASES[False]].astype(np.float32) / 255 if subset else base
+    return net_input(base, mean, cover, colour, true_shapes, less)
+
+
+def colourless(x: torch.Tensor) -> torch.Tensor:
+    """The inputs the same patches give the net without colour: the subset image as base."""
+    out = x.clone()
+    out[:, :3] = x[:, 9:12]
+    out[:, 7] = 0
+    return out
 
 
 def load_views(root: Path, scenes: list[str]) -> list[dict]:
@@ -90,7 +102,8 @@ def sample_batch(views: list[dict], rng: np.random.Generator, batch: int, crop: 
     xs, ys = [], []
     for _ in range(batch):
         v = views[rng.integers(len(views))]
-        x = inputs(v, bool(rng.integers(2)), bool(rng.random() < 0.3))
+        colour = bool(rng.integers(2))
+        x = inputs(v, colour, bool(rng.random() < 0.3), not colour or rng.random() >= NO_SUBSET)
         y = v["photo"].astype(np.float32).transpose(2, 0, 1) / 127.5 - 1
         h, w = y.shape[1:]
         top, left = rng.integers(h - crop + 1), rng.integers(w - crop + 1)
@@ -139,6 +152,10 @@ def evaluate(net: PatchRefineNet, views: list[dict]) -> dict[str, float]:
                 sums.setdefault(f"patches {name}", []).append(score(_blend01(x), target).ssim)
                 sums.setdefault(f"net {name}", []).append(mine)
                 sums.setdefault(f"loses {name}", []).append(float(mine < cascade))
+                if colour:  # against every attack reading fewer attributes
+                    less = max(sums[f"net zD+{PASTES[true_shapes]}"][-1], sums["cascade zD"][-1])
+                    less = max(less, sums[f"patches zD+{PASTES[true_shapes]}"][-1])
+                    sums.setdefault(f"loses to less {name}", []).append(float(mine < less))
     net.train()
     return {k: float(np.mean(s)) for k, s in sums.items()}
 
@@ -179,10 +196,11 @@ def fit_patch_refine(
     last, step, best = run_dir / "last.pt", 0, None
     if last.is_file():
         state = torch.load(last, weights_only=False, map_location="cpu")
-        net.load_state_dict({k: v.float() for k, v in state["model"].items()})
-        if "optim" in state:
+        grown = state["model"]["stem.0.weight"].shape[1] != CHANNELS
+        net.load_state_dict(widened(state["model"]))
+        if "optim" in state and not grown:  # a widened stem starts Adam and the best afresh
             opt.load_state_dict(state["optim"])
-        step, best = state["step"], state.get("best")
+        step, best = state["step"], None if grown else state.get("best")
     sched = lambda s: 0.5 * (1 + np.cos(np.pi * min(s / cfg.steps, 1.0)))  # noqa: E731
     start = time.time()
     with open(run_dir / "log.jsonl", "a") as log:
@@ -193,8 +211,8 @@ def fit_patch_refine(
                 g["lr"] = cfg.lr * sched(step)
             pred = net(x)
             loss = ssim_loss(pred, y) + cfg.l1 * (pred - y).abs().mean()
-            if cfg.hinge:  # never lose to the cascade it reads: a penalty per crop where it does
-                loss = loss + cfg.hinge * losing(pred, x[:, :3], y)
+            if cfg.hinge:  # never lose to less: a penalty per crop where it does
+                loss = loss + cfg.hinge * losing(pred, references(net, x), y)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -216,14 +234,39 @@ def fit_patch_refine(
     return best or {}
 
 
-def losing(pred: torch.Tensor, base: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean over the batch of how far each crop's SSIM falls below its cascade image's."""
+def references(net: PatchRefineNet, x: torch.Tensor) -> list[torch.Tensor]:
+    """What each crop must not lose to: the cascade image it reads and, where it reads colour,
+    the colourless cascade's and the net's own output without colour (all reading less)."""
+    refs = [x[:, :3], x[:, 9:12]]
+    has_colour = x[:, 7, 0, 0] > 0.5
+    if has_colour.any():
+        with torch.no_grad():
+            net.eval()
+            less = net(colourless(x))
+            net.train()
+        refs.append(torch.where(has_colour[:, None, None, None], less, x[:, :3]))
+    return refs
+
+
+def losing(pred: torch.Tensor, refs: list[torch.Tensor], target: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of how far each crop's SSIM falls below the best of `refs`'."""
+    one = lambda a, i: ssim_loss(a[i : i + 1], target[i : i + 1])  # noqa: E731
     gaps = [
-        ssim_loss(pred[i : i + 1], target[i : i + 1])
-        - ssim_loss(base[i : i + 1], target[i : i + 1]).detach()
+        one(pred, i) - torch.stack([one(r, i) for r in refs]).min().detach()
         for i in range(len(pred))
     ]
     return torch.stack(gaps).clamp_min(0).mean()
+
+
+def widened(model: dict) -> dict:
+    """The float state dict; a stem that reads OLD_CHANNELS inputs gets zero weights for the
+    new ones (the same function, so training resumes where the narrower net stopped)."""
+    out = {k: v.float() for k, v in model.items()}
+    w = out["stem.0.weight"]
+    if w.shape[1] == OLD_CHANNELS:
+        pad = torch.zeros(w.shape[0], CHANNELS - OLD_CHANNELS, *w.shape[2:])
+        out["stem.0.weight"] = torch.cat([w, pad], 1)
+    return out
 
 
 def _gain(metrics: dict[str, float]) -> float:
@@ -243,7 +286,7 @@ def load_patch_refine(path: Path) -> tuple[PatchRefineNet, dict]:
         state["config"] = torch.load(beside, weights_only=False, map_location="cpu")["config"]
     cfg = state.get("config") or asdict(PatchRefineConfig())
     net = PatchRefineNet(cfg["width"])
-    net.load_state_dict({k: v.float() for k, v in state["model"].items()})
+    net.load_state_dict(widened(state["model"]))
     return net.eval(), {"step": state["step"], "config": cfg}
 
 
@@ -271,7 +314,7 @@ def export_patch_refine(run_dir: Path, models_dir: Path, size: int) -> dict:
     path = models_dir / "patch_refine.onnx"
     rng = np.random.default_rng(1)
     x = rng.uniform(-1, 1, (1, CHANNELS, 128, 192)).astype(np.float32)
-    x[:, 6:] = (x[:, 6:] + 1) / 2
+    x[:, 6:9] = (x[:, 6:9] + 1) / 2  # coverage and flags in [0, 1]
     with torch.no_grad():
         want = net(torch.from_numpy(x)).numpy()
         torch.onnx.export(
@@ -295,8 +338,9 @@ def export_patch_refine(run_dir: Path, models_dir: Path, size: int) -> dict:
         "size": size,
         "size_multiple": SIZE_MULTIPLE,
         "inputs": {
-            "x": "1x9xHxW: base RGB, patch mean RGB (both [-1, 1]), coverage w / (w + PRIOR), "
-            "colour shipped, shapes true (0 / 1 planes)"
+            "x": "1x12xHxW: base RGB, patch mean RGB (both [-1, 1]), coverage w / (w + PRIOR), "
+            "colour shipped, shapes true (0 / 1 planes), the colourless cascade's RGB ([-1, 1]; "
+            "the base where none ran)"
         },
         "output": "out: 1x3xHxW image in [-1, 1]",
         # "steps": the cumulative steps behind these weights (a resumed run adds to them).
