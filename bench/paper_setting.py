@@ -15,7 +15,7 @@ attributes is beaten by one reading fewer, or by a flat guess. Writes OUT/paper_
 and .json.
 
     python bench/paper_setting.py [--cache cache/] [--scenes kitchen,strecha_herzjesu,statue]
-        [--size 256] [--max-cameras 4] [--frame centre] [--out bench/results]
+        [--size 256] [--max-cameras 12] [--frame centre] [--out bench/results]
 """
 
 from __future__ import annotations
@@ -174,7 +174,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=REPO / "cache")
     ap.add_argument("--scenes", default="kitchen,strecha_herzjesu,statue")
     ap.add_argument("--size", type=int, default=256)
-    ap.add_argument("--max-cameras", type=int, default=4)
+    ap.add_argument("--max-cameras", type=int, default=12)
     ap.add_argument("--frame", default="centre", choices=["centre", "full"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results")

@@ -137,6 +137,20 @@ def test_patch_data_is_what_the_scan_attacks_with():
         assert arrays["cover_K"].max() > 0 and arrays["cover_G"].max() > 0
 
 
+@needs_head
+def test_patch_data_of_a_subsampled_map_pastes_only_the_kept_points_patches():
+    one = lambda keep: next(  # noqa: E731
+        scene_views(EXAMPLE, EXAMPLE / "images", 128, models_dir=REPO / "models", keep=keep)
+    )
+    full, sparse = one(1.0), one(0.3)
+    assert full["name"] == sparse["name"]
+    assert np.array_equal(full["arrays"]["photo"], sparse["arrays"]["photo"])
+    for tag in ("G", "K"):  # inferred shapes and the release's: the kept points' keypoints
+        cover = lambda v: v["arrays"][f"cover_{tag}"].astype(float).sum()  # noqa: E731, B023
+        assert cover(sparse) < 0.6 * cover(full)
+    assert sparse["ssim"]["cascade zD"] != full["ssim"]["cascade zD"]
+
+
 @pytest.mark.skipif(load_patch_refine_entry(REPO / "models") is None, reason="not shipped")
 def test_the_patch_refine_net_runs_in_the_release_and_the_paper_setting(tmp_path):
     summary = run_summary(

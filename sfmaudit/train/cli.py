@@ -380,7 +380,16 @@ def keypoints(cache_dir: Path, folders, max_features: int, per_photo: int, seed:
 @click.option("--scenes", default=None, help="Comma-separated scenes (default: every project).")
 @click.option("--size", default=256, show_default=True, help="Short side of each camera's arrays.")
 @click.option("--seed", default=0, show_default=True)
-def patchdata(cache_dir: Path, out_dir: Path, scenes: str | None, size: int, seed: int) -> None:
+@click.option(
+    "--keep",
+    default=1.0,
+    show_default=True,
+    type=click.FloatRange(0, 1, min_open=True),
+    help="Share of the points kept (as `--keep`); below 1 a scene is written as <scene>-keep<F>.",
+)
+def patchdata(
+    cache_dir: Path, out_dir: Path, scenes: str | None, size: int, seed: int, keep: float
+) -> None:
     """The patch RefineNet's inputs at every camera of the scenes built with --keep-project."""
     from .patchdata import write_scene
 
@@ -392,8 +401,9 @@ def patchdata(cache_dir: Path, out_dir: Path, scenes: str | None, size: int, see
         if not (project / "database.db").is_file() or not meta.is_file():
             raise InputError(project, "no project: run `train build --keep-project`")
         images = Path(json.loads(meta.read_text())["images_dir"])
-        count = write_scene(project, images, out_dir / name, size, seed)
-        click.echo(f"{name}: {count} cameras")
+        folder = name if keep == 1 else f"{name}-keep{keep:g}"
+        count = write_scene(project, images, out_dir / folder, size, seed, keep)
+        click.echo(f"{folder}: {count} cameras")
 
 
 @train.command()
@@ -453,7 +463,12 @@ TRAIN_SETS_NOTE = "bsds500, imagenet_sample, sun_hays80, urban100 (single photos
 @click.option("--crop", default=192, show_default=True)
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--width", default=1.0, show_default=True, help="Channel multiplier.")
-@click.option("--hinge", default=0.0, show_default=True, help="Weight of losing to the cascade.")
+@click.option(
+    "--hinge",
+    default=0.0,
+    show_default=True,
+    help="Weight of losing to an attack reading fewer attributes.",
+)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--threads", default=2, show_default=True)
 @click.option("--eval-every", default=250, show_default=True)

@@ -220,7 +220,11 @@ def fit_patch_refine(
             if step % cfg.eval_every == 0 or step == cfg.steps:
                 metrics = evaluate(net, held)
                 gain = _gain(metrics)
-                record = {"step": step, "loss": float(loss), "s": round(time.time() - start, 1)}
+                record = {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    "s": round(time.time() - start, 1),
+                }
                 log.write(json.dumps(record | {"gain": gain} | metrics) + "\n")
                 log.flush()
                 if best is None or gain > best["gain"]:

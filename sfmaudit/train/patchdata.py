@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..api import variant_specs
 from ..attack import ViewContext
 from ..gate import Gate
 from ..geometry import open_geometry
@@ -26,6 +25,7 @@ from ..plan import ScanOptions, build_plan
 from ..scan import run_attacks, to_u8, view_photo
 from ..sfmmap import load_map
 from ..source import open_source
+from ..strip import StripSpec, strip
 
 FORMAT = 1
 PASTES = ("G", "K")  # inferred shapes (paper setting), true shapes (release setting)
@@ -38,9 +38,15 @@ def u8_mean_and_cover(pasted: Pasted) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_views(
-    project: Path, images: Path, size: int, seed: int = 0, models_dir: Path | None = None
+    project: Path,
+    images: Path,
+    size: int,
+    seed: int = 0,
+    models_dir: Path | None = None,
+    keep: float = 1.0,
 ) -> Iterator[dict]:
-    """Each scorable registered camera's arrays (see the module doc) and its scan scores."""
+    """Each scorable registered camera's arrays (see the module doc) and its scan scores;
+    `keep` < 1: of the map subsampled to that share of its points (as `--keep` does)."""
     with open_source(str(project), None, images, progress=False) as source:
         sfm = load_map(source, seed)
     found = open_geometry(models_dir, 1)  # one thread per net: run one process per core
@@ -50,7 +56,10 @@ def scene_views(
     options = ScanOptions(
         size=size, seed=seed, virtual=0, models_dir=models_dir, reid=False, frame="full", threads=1
     )
-    plan = build_plan(sfm, variant_specs(["keypoints"], [], seed), options, Gate.parse(()))
+    spec = StripSpec.parse(["keypoints"], keep=keep, seed=seed)
+    plan = build_plan(sfm, [spec], options, Gate.parse(()))
+    # The release setting of the same points: a subsample ships only their keypoints.
+    shapes = strip(sfm, StripSpec.parse([], keep=keep, seed=seed)) if keep < 1 else sfm
     variant = plan.variants[0]
     for view in plan.views:
         photo = view_photo(plan, view)
@@ -60,7 +69,7 @@ def scene_views(
         ctx.main = variant.attack
         run_attacks(ctx, variant.attacks, None)
         inferred = next((v for k, v in ctx._pasted.items() if k[0] == "pasted-inferred"), None)
-        keypoints = sfm.keypoints.read(sfm, view.image_id) if sfm.keypoints else None
+        keypoints = shapes.keypoints.read(shapes, view.image_id) if shapes.keypoints else None
         if inferred is None or keypoints is None or "cascade zD" not in ctx.images:
             continue
         crop = ctx.report
@@ -73,16 +82,18 @@ def scene_views(
         yield {"name": view.name, "arrays": out, "ssim": scores}
 
 
-def write_scene(project: Path, images: Path, out: Path, size: int, seed: int = 0) -> int:
+def write_scene(
+    project: Path, images: Path, out: Path, size: int, seed: int = 0, keep: float = 1.0
+) -> int:
     """Write every camera's arrays under `out/` (index.json last); the number written. A scene
     whose index.json exists is kept as it is."""
     if (out / "index.json").is_file():
         return len(json.loads((out / "index.json").read_text())["views"])
     out.mkdir(parents=True, exist_ok=True)
     index = []
-    for i, view in enumerate(scene_views(project, images, size, seed)):
+    for i, view in enumerate(scene_views(project, images, size, seed, keep=keep)):
         np.savez_compressed(out / f"{i:04d}.npz", **view["arrays"])
         index.append({"file": f"{i:04d}.npz", "name": view["name"], "ssim": view["ssim"]})
-    meta = {"format": FORMAT, "size": size, "seed": seed, "views": index}
+    meta = {"format": FORMAT, "size": size, "seed": seed, "keep": keep, "views": index}
     (out / "index.json").write_text(json.dumps(meta, indent=1) + "\n")
     return len(index)
