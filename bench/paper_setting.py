@@ -53,15 +53,17 @@ LEVELS = ("cascades", "+ inferred patches", "all")
 
 def level_of(name: str) -> int:
     """0 for cascades and interpolation, 1 for patches pasted on guesses, 2 for the net."""
-    if name.startswith("cascade ") and name.endswith(("+G", "+K")):
+    first = name.split(",")[0]  # a composite: the level of the structure it keeps
+    if first.startswith("cascade ") and first.endswith(("+G", "+K")):
         return 2
-    return 1 if name.startswith("patches") else 0
+    return 1 if first.startswith("patches") else 0
 
 
 def reads(name: str) -> set[str]:
-    """The attributes an attack reads, from its name ('cascade zD+G' -> z, D, G)."""
+    """The attributes an attack reads, from its name ('cascade zD+G' -> z, D, G; a composite
+    'patches zD+G, colour of cascade zDC' also reads C)."""
     word = name.split(",")[0].split()[-1] if name != "interpolation" else "zC"
-    return set(word.replace("+", ""))
+    return set(word.replace("+", "")) | ({"C"} if ", colour of " in name else set())
 
 
 def camera_rows(summary: dict) -> dict[str, list[dict]]:
@@ -85,12 +87,13 @@ def best(attacks: dict[str, float], level: int) -> float:
 
 
 def beaten(cam: dict) -> tuple[bool, bool]:
-    """Whether the attack reading every attribute of the variant loses to one reading fewer,
-    and whether a flat guess beats every attack."""
+    """Whether the best attack reading every attribute of the variant loses to one reading
+    fewer, and whether a flat guess beats every attack."""
     attacks = cam["attacks"]
-    full = max(attacks, key=lambda k: (len(reads(k)), level_of(k)))
-    subsets = [v for k, v in attacks.items() if reads(k) < reads(full)]
-    return bool(subsets) and max(subsets) > attacks[full], cam["flat"] > max(attacks.values())
+    most = max((reads(k) for k in attacks), key=len)
+    full = max(v for k, v in attacks.items() if reads(k) == most)
+    subsets = [v for k, v in attacks.items() if reads(k) < most]
+    return bool(subsets) and max(subsets) > full, cam["flat"] > max(attacks.values())
 
 
 def scene_summary(project: Path, images: Path, args) -> dict:

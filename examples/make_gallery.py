@@ -131,9 +131,11 @@ def gallery_body(rows: list[dict], attack: Attack, models_dir: Path, args, relea
     """The markdown between the markers: how it was made, then one table row per camera."""
     setting = (
         " Paper setting (the map as `--strip keypoints` writes it): z+D+G, the camera's "
-        "observed points with the map's descriptors, their orientation and scale inferred by "
-        "`geometry.onnx` from the neighbourhood, decoded and pasted over the z+D image "
-        "(`sfmaudit/geometry.py`). Release setting: each camera's own keypoints (affine shape "
+        "observed points with their own descriptors, their orientation and scale inferred by "
+        "`geometry.onnx` from the neighbourhood (the scale calibrated for maps or the head's "
+        "own, whichever the patch RefineNet scores higher at that camera, as the scan's leak "
+        "takes the best), decoded and pasted over the z+D image (`sfmaudit/geometry.py`). "
+        "Release setting: each camera's own keypoints (affine shape "
         "and descriptor, as the map's `database.db` ships them) decoded by `decoder.onnx` and "
         "pasted over the cascade's image (`sfmaudit/patches.py`). Patch RefineNet: "
         "`patch_refine.onnx` reading the cascade's image and those patches "
@@ -174,9 +176,15 @@ def _attacks(sfm, models_dir: Path, size: int, threads: int):
     if entry is None or sfm.keypoints is None or full.cascade is None or not found or not refiner:
         return full, depth_sift, (), ()
     head, decoder = found
-    # The paper's setting: the points' descriptors, shapes inferred from context.
-    inferred = InferredPatchAttack(("z", "D"), decoder, depth_sift.name, head=head)
-    paper = (inferred, PatchRefineAttack(inferred, refiner))
+    # The paper's setting: the points' descriptors, shapes inferred from context, at the
+    # calibrated scale and, where a calibration ships, at the head's own (as a scan tries both).
+    scales = (True, False) if head.entry.scale_calibration is not None else (True,)
+    paper = []
+    for calibrated in scales:
+        inferred = InferredPatchAttack(
+            ("z", "D"), decoder, depth_sift.name, head=head, calibrated=calibrated
+        )
+        paper.append((inferred, PatchRefineAttack(inferred, refiner)))
     true = PatchAttack(("z", "D", "C"), decoder, full.name)
     release = (PatchAttack(("z", "D"), decoder, depth_sift.name), true)
     return full, depth_sift, paper, (*release, PatchRefineAttack(true, refiner))
@@ -190,6 +198,15 @@ def _images(sfm, view, cascades, size, photo, patches):
         patches=patches,
     )  # fmt: skip
     return result, [memo[((), a.key)] for a in (*cascades[::-1], *patches)]
+
+
+def _paper_images(sfm, view, cascades, size, photo, hypotheses):
+    """`_images` of the scale hypothesis whose patch RefineNet scores best at this view (the
+    one a scan's leak reports); the cascades alone where there is none."""
+    if not hypotheses:
+        return _images(sfm, view, cascades, size, photo, ())
+    runs = [_images(sfm, view, cascades, size, photo, h) for h in hypotheses]
+    return max(runs, key=lambda run: run[1][-1][1].ssim)
 
 
 def make_gallery(
@@ -207,7 +224,7 @@ def make_gallery(
             photo, note, _ = load_view_photo(view, size)
             if photo is None:
                 raise InputError(view.photo or EXAMPLE, f"{view.name}: {note}")
-            result, shown = _images(bare, view, (full, depth_sift), size, photo, paper)
+            result, shown = _paper_images(bare, view, (full, depth_sift), size, photo, paper)
             if release:
                 shown += _images(sfm, view, (full, depth_sift), size, photo, release)[1][2:]
             panels = [result.thumbs["points"]]

@@ -409,6 +409,13 @@ def _patch_refine(ctx: PlanContext) -> list[Attack]:
     return [] if ctx.patches is not None else patch_refine_attacks(ctx)
 
 
+def _refined_composite(ctx: PlanContext) -> list[Attack]:
+    """The patch RefineNet's colourless outputs under the variant's colour."""
+    from .composite import refined_composite_attacks
+
+    return [] if ctx.patches is not None else refined_composite_attacks(ctx)
+
+
 def _references(ctx: PlanContext) -> list[Attack]:
     """The flat no-information references."""
     return [FlatReference("grey"), FlatReference("mean colour")]
@@ -423,6 +430,7 @@ ATTACKS: dict[str, Callable[[PlanContext], list[Attack]]] = {
     "geometry": _geometry,
     "composite": _composite,
     "patch_refine": _patch_refine,
+    "refined composite": _refined_composite,
     "references": _references,
 }
 

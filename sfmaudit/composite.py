@@ -3,7 +3,8 @@
 The decoder's patches carry structure (edges, text, texture) but little colour, so a release
 attack pasted over a colour cascade comes out greyish and can lose to the same patches on
 grey. An attacker holding both takes the luminance of the one and the chrominance of the
-other (YCrCb, as a JPEG stores them): `composite` runs after the attacks it merges.
+other (YCrCb, as a JPEG stores them): `composite` runs after the attacks it merges, and
+`refined composite` puts the patch RefineNet's colourless output under the same colour.
 """
 
 from __future__ import annotations
@@ -73,3 +74,16 @@ def composite_attacks(ctx) -> list:
     colour = main.name
     patches = [a.name for a in ctx.planned if a.family in ("patches", "geometry")]
     return [CompositeAttack(p, colour) for p in patches if "C" not in p.split()[1]]
+
+
+def refined_composite_attacks(ctx) -> list:
+    """The patch RefineNet's colourless outputs (`cascade zD+G`, `+K`) of a variant with
+    colour, under its own attack's colour: structure learned from the patches, colour from the
+    cascade that reads it."""
+    from .patch_refine import PatchRefineAttack
+
+    main = ctx.main
+    if "C" not in main.attrs:
+        return []
+    nets = [a.name for a in ctx.planned if isinstance(a, PatchRefineAttack) and "C" not in a.attrs]
+    return [CompositeAttack(n, main.name) for n in nets]

@@ -7,6 +7,14 @@ around it fixes that frame. The geometry head (`models/geometry.onnx`, trained b
 `sfmaudit.train.orient`) predicts each visible point's orientation and scale from its
 descriptor and its nearest visible neighbours' descriptors and offsets in the view; the
 descriptor decoder's patches are then pasted through those frames, as in the release setting.
+
+The head was trained on photos' full keypoint sets, where the neighbours' spacing tracks the
+keypoints' scale; a map's observed points are a sparse, uneven subset, so its scale follows
+that spacing too closely. Where the manifest holds a `scale_calibration` (fitted by `train
+calibrate-scale` on training scenes' true shapes), the scale is instead regressed on the
+spacing and the head's own estimate, both relative to the image's long side: `patches zD+G`.
+The head's own scale stays as a second hypothesis (`patches zD+G, head scale`), since the
+calibration, better on most real scenes, is worse on some (the bundled synthetic room).
 """
 
 from __future__ import annotations
@@ -35,11 +43,13 @@ class GeometryEntry:
     sha256: str
     bins: int
     neighbours: int
+    # log2(scale / side) = a + b log2(spacing / side) + c log2(head's scale / spacing)
+    scale_calibration: tuple[float, float, float] | None = None
     meta: dict = field(default_factory=dict, compare=False, hash=False)
 
     def describe(self) -> dict:
         """Facts for the report."""
-        keys = ("training", "validation", "parity_max_abs_diff")
+        keys = ("training", "validation", "parity_max_abs_diff", "scale_calibration")
         facts = {"file": self.path.name, "sha256": self.sha256, "neighbours": self.neighbours}
         return facts | {k: self.meta[k] for k in keys if k in self.meta}
 
@@ -53,7 +63,23 @@ def load_geometry_entry(models_dir: Path | None = None) -> GeometryEntry | None:
     bins, neighbours = raw.get("bins"), raw.get("neighbours")
     if not isinstance(bins, int) or not isinstance(neighbours, int) or bins < 4 or neighbours < 2:
         raise InputError(manifest, '"geometry" needs integer "bins" (>= 4) and "neighbours" (>= 2)')
-    return GeometryEntry(path, sha, bins, neighbours, dict(raw))
+    return GeometryEntry(path, sha, bins, neighbours, _calibration(raw, manifest), dict(raw))
+
+
+CALIBRATION_TERMS = ("intercept", "log_spacing", "log_head")
+
+
+def _calibration(raw: dict, manifest: Path) -> tuple[float, float, float] | None:
+    """The entry's scale calibration coefficients, None where it has none."""
+    found = raw.get("scale_calibration")
+    if found is None:
+        return None
+    values = [found.get(k) if isinstance(found, dict) else None for k in CALIBRATION_TERMS]
+    if not all(isinstance(v, int | float) and np.isfinite(v) for v in values):
+        raise InputError(
+            manifest, f'"scale_calibration" needs finite {", ".join(CALIBRATION_TERMS)}'
+        )
+    return tuple(float(v) for v in values)
 
 
 def neighbourhoods(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -86,8 +112,11 @@ class GeometryHead:
         self.entry = entry
         self.session = verified_session(entry.path, entry.sha256, threads, "geometry model")
 
-    def frames(self, xy: np.ndarray, descriptors: np.ndarray) -> np.ndarray:
-        """(N, 2, 2) COLMAP keypoint shapes for points at `xy` (pixels) with `descriptors`."""
+    def frames(
+        self, xy: np.ndarray, descriptors: np.ndarray, side: float | None = None
+    ) -> np.ndarray:
+        """(N, 2, 2) COLMAP keypoint shapes for points at `xy` (pixels) with `descriptors`;
+        `side`: the image's long side (pixels), for the scale calibration where one ships."""
         k = self.entry.neighbours
         idx, offsets, radius = neighbourhoods(xy, k)
         d = descriptors.astype(np.float32)
@@ -99,9 +128,21 @@ class GeometryHead:
             logits.append(out[0])
             log_scale.append(out[1])
         angle = decode_angles(np.concatenate(logits))
-        scale = np.exp(np.concatenate(log_scale)) * radius
+        scale = calibrated(np.exp(np.concatenate(log_scale)), radius, side, self.entry)
         c, s = np.cos(angle) * scale, np.sin(angle) * scale
         return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)
+
+
+def calibrated(
+    relative: np.ndarray, radius: np.ndarray, side: float | None, entry: GeometryEntry
+) -> np.ndarray:
+    """Scales in pixels from the head's (`relative` to the spacing `radius`): as the head has
+    it, or through the entry's calibration where it has one and the image's side is known."""
+    if entry.scale_calibration is None or not side:
+        return relative * radius
+    a, b, c = entry.scale_calibration
+    log2 = a + b * np.log2(radius / side) + c * np.log2(relative)
+    return np.exp2(log2) * side
 
 
 _OPEN: dict[tuple, object] = {}  # (what, file, sha256, threads) -> session: one per process
@@ -127,19 +168,21 @@ class InferredPatchAttack(PatchAttack):
     """Decoded patches of the visible points' descriptors, pasted through inferred shapes."""
 
     head: GeometryHead | None = None
+    calibrated: bool = True  # the manifest's scale calibration (where it has none: the head's)
     family: str = "geometry"
     setting: str = "paper"
     stage: str = "geometry_s"
 
     @property
     def name(self) -> str:
-        """e.g. 'patches zD+G' (G: keypoint geometry inferred from the neighbourhood)."""
-        return f"patches {''.join(self.attrs)}+G"
+        """e.g. 'patches zD+G' (G: keypoint geometry inferred from the neighbourhood), or
+        'patches zD+G, head scale' (the head's own scale, beside a calibrated one)."""
+        return f"patches {''.join(self.attrs)}+G" + ("" if self.calibrated else ", head scale")
 
     @property
     def key(self) -> tuple:
         """What decides its output on given points."""
-        return ("geometry", self.attrs, self.base, self.head.entry.sha256)
+        return ("geometry", self.attrs, self.base, self.head.entry.sha256, self.calibrated)
 
     def models(self) -> list[dict]:
         """The head and the decoder."""
@@ -151,12 +194,11 @@ class InferredPatchAttack(PatchAttack):
 
     def pasted(self, ctx):
         """The visible points' patches pasted through their inferred shapes (once per view)."""
-        keypoints = ctx.shared(("inferred", self.head.entry.sha256), lambda: _inferred(ctx, self))
+        tag = (self.head.entry.sha256, self.calibrated)
+        keypoints = ctx.shared(("inferred", *tag), lambda: _inferred(ctx, self))
         if keypoints is None:
             return None
-        return ctx.shared(
-            ("pasted-inferred", self.head.entry.sha256), lambda: self.paste_all(ctx, keypoints)
-        )
+        return ctx.shared(("pasted-inferred", *tag), lambda: self.paste_all(ctx, keypoints))
 
 
 def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
@@ -177,7 +219,8 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     points, xy, descriptors = found
     if len(points) <= attack.head.entry.neighbours:
         return None
-    return CameraKeypoints(xy, attack.head.frames(xy, descriptors), descriptors)
+    side = max(ctx.view.camera.width, ctx.view.camera.height) if attack.calibrated else None
+    return CameraKeypoints(xy, attack.head.frames(xy, descriptors, side), descriptors)
 
 
 def _observed(sfm, image_id: int | None) -> tuple[np.ndarray, ...] | None:
@@ -223,4 +266,9 @@ def inferred_attacks(ctx) -> list:
     head, decoder = found
     cascades = {a.attrs: a.name for a in (main, *ctx.subsets) if a.cascade is not None}
     wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(main.attrs)]
-    return [InferredPatchAttack(a, decoder, cascades.get(a), head=head) for a in wanted]
+    scales = (True, False) if head.entry.scale_calibration is not None else (True,)
+    return [
+        InferredPatchAttack(a, decoder, cascades.get(a), head=head, calibrated=c)
+        for c in scales
+        for a in wanted
+    ]

@@ -155,7 +155,7 @@ class PatchRefineAttack:
     @property
     def name(self) -> str:
         """e.g. 'cascade zD+G' (the cascade that reads the inferred-shape patches)."""
-        return "cascade " + self.source.name.split()[1]
+        return "cascade " + self.source.name.split(" ", 1)[1]
 
     @property
     def attrs(self) -> tuple[str, ...]:

@@ -91,7 +91,9 @@ def test_the_net_over_colour_patches_also_reads_the_colourless_cascade():
         for v in plan.variants
     ]
     assert {"cascade zDC+K", "cascade zD+K"} <= set(nets[0])
-    assert {"cascade zDC+G", "cascade zD+G"} == set(nets[1])
+    # The calibrated scale and the head's own: two hypotheses for the paper setting.
+    assert {"cascade zDC+G", "cascade zD+G"} <= set(nets[1])
+    assert {"cascade zDC+G, head scale", "cascade zD+G, head scale"} <= set(nets[1])
     for found in nets:
         assert all(subset == ("cascade zD" if "zDC" in n else None) for n, subset in found.items())
     alone, _ = scan_plan(sfm, specs[1:], models_dir=REPO / "models", max_cameras=1, subsets=False)
@@ -145,9 +147,11 @@ def test_patch_data_of_a_subsampled_map_pastes_only_the_kept_points_patches():
     full, sparse = one(1.0), one(0.3)
     assert full["name"] == sparse["name"]
     assert np.array_equal(full["arrays"]["photo"], sparse["arrays"]["photo"])
-    for tag in ("G", "K"):  # inferred shapes and the release's: the kept points' keypoints
-        cover = lambda v: v["arrays"][f"cover_{tag}"].astype(float).sum()  # noqa: E731, B023
-        assert cover(sparse) < 0.6 * cover(full)
+    # The release's true shapes: only the kept points' keypoints are pasted.
+    cover = lambda v: v["arrays"]["cover_K"].astype(float).sum()  # noqa: E731
+    assert cover(sparse) < 0.6 * cover(full)
+    # Inferred shapes grow with the neighbours' spacing: other patches, not fewer pixels.
+    assert not np.array_equal(sparse["arrays"]["cover_G"], full["arrays"]["cover_G"])
     assert sparse["ssim"]["cascade zD"] != full["ssim"]["cascade zD"]
 
 
@@ -161,6 +165,22 @@ def test_the_patch_refine_net_runs_in_the_release_and_the_paper_setting(tmp_path
     # Unstripped, the camera's true shapes ship: no shapes are guessed there.
     assert {"cascade zDC+K", "cascade zD+K"} <= names[0] and not any("+G" in n for n in names[0])
     assert {"cascade zDC+G", "cascade zD+G"} <= names[1] and not any("+K" in n for n in names[1])
+    # The colourless net's output under the colour cascade's chroma, in either setting.
+    assert "cascade zD+K, colour of cascade zDC" in names[0]
+    assert "cascade zD+G, colour of cascade zDC" in names[1]
+
+
+def test_a_composite_keeps_the_structures_luminance_and_the_colours_chroma():
+    import cv2
+
+    from sfmaudit.composite import merge
+
+    rng = np.random.default_rng(0)
+    structure, colour = rng.random((2, 16, 16, 3), dtype=np.float32) * 0.5 + 0.25
+    out = merge(structure, colour)
+    ycc = lambda a: cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2YCrCb)  # noqa: E731
+    assert np.allclose(ycc(out)[..., 0], ycc(structure)[..., 0], atol=1e-3)
+    assert np.allclose(ycc(out)[..., 1:], ycc(colour)[..., 1:], atol=1e-3)
 
 
 shipped = pytest.mark.skipif(

@@ -340,6 +340,7 @@ def test_no_release_plans_no_patch_attacks_and_no_sift_plans_none_either():
     names = [[p.name for p in v.patches] for v in plan.variants]
     both = ["patches zDC+K", "patches zD+K", "patches zD+K, colour of cascade zDC"]
     both += ["cascade zDC+K", "cascade zD+K"]  # the patch RefineNet over each
+    both += ["cascade zD+K, colour of cascade zDC"]  # its colourless output under colour
     # The composite merges the colourless one.
     assert names == [both, [], ["patches zD+K", "cascade zD+K"]]
     assert plan.variants[0].holds(plan.variants[2]) and not plan.variants[1].holds(plan.variants[0])

@@ -518,6 +518,29 @@ def export_geometry_cmd(run_dir: Path, out: Path, compact: Path | None) -> None:
     click.echo(f"{out / entry['file']}: {entry['bytes']:,} bytes, parity {diff:.2e}")
 
 
+@train.command(name="calibrate-scale")
+@click.argument("cache_dir", type=DIR)
+@click.option("--train", "train_scenes", required=True, help="Comma-separated scenes to fit on.")
+@click.option("--val", "val_scenes", required=True, help="Comma-separated held-out scenes.")
+@click.option("--models", type=DIR, default=Path("models"), show_default=True)
+@click.option("--cameras", default=10, show_default=True, help="Cameras per scene.")
+def calibrate_scale_cmd(
+    cache_dir: Path, train_scenes: str, val_scenes: str, models: Path, cameras: int
+) -> None:
+    """Fit the geometry head's scale calibration on scenes built with --keep-project."""
+    from .scale_calibration import calibrate
+
+    record = calibrate(cache_dir, list(_names(train_scenes)), list(_names(val_scenes)), models,
+                       cameras)  # fmt: skip
+    for name, found in record["validation"].items():
+        head, cal = found["head"], found["calibrated"]
+        click.echo(
+            f"{name}: median |error| {head['median_abs_octaves']:.2f} -> "
+            f"{cal['median_abs_octaves']:.2f} octaves (bias {head['bias']:+.2f} -> "
+            f"{cal['bias']:+.2f}), {found['keypoints']} keypoints"
+        )
+
+
 @train.command(name="export-decoder")
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--out", type=DIR, default=Path("models"), show_default=True)

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..attack import ViewContext
 from ..gate import Gate
-from ..geometry import open_geometry
+from ..geometry import InferredPatchAttack, open_geometry
 from ..patch_refine import mean_and_cover
 from ..patches import Pasted, paste
 from ..plan import ScanOptions, build_plan
@@ -67,8 +67,10 @@ def scene_views(
             continue
         ctx = ViewContext(variant.sfm, view, size, photo.target, variant.colour, {}, ())
         ctx.main = variant.attack
-        run_attacks(ctx, variant.attacks, None)
-        inferred = next((v for k, v in ctx._pasted.items() if k[0] == "pasted-inferred"), None)
+        run_attacks(ctx, [a for a in variant.attacks if _needed(a)], None)
+        # The shapes `patches zD+G` pastes (calibrated where a calibration ships).
+        found = {k[-1]: v for k, v in ctx._pasted.items() if k[0] == "pasted-inferred"}
+        inferred = found.get(True)
         keypoints = shapes.keypoints.read(shapes, view.image_id) if shapes.keypoints else None
         if inferred is None or keypoints is None or "cascade zD" not in ctx.images:
             continue
@@ -80,6 +82,15 @@ def scene_views(
             out[f"mean_{tag}"], out[f"cover_{tag}"] = u8_mean_and_cover(pasted)
         scores = {name: s.ssim for name, s in ctx.scores.items()}
         yield {"name": view.name, "arrays": out, "ssim": scores}
+
+
+def _needed(attack) -> bool:
+    """The attacks whose images the arrays hold: the cascades and `patches zD+G` (calibrated
+    where a calibration ships) and the flat references the scores need; not the nets and
+    merges over them."""
+    if isinstance(attack, InferredPatchAttack):
+        return attack.calibrated
+    return attack.kind != "attack" or attack.family in ("cascade", "interpolation")
 
 
 def write_scene(

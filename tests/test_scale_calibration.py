@@ -1,0 +1,84 @@
+"""The geometry head's scale calibration: its formula, its fit, and a malformed one refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import EXAMPLE, REPO, run_cli
+
+from sfmaudit.geometry import GeometryEntry, calibrated, load_geometry_entry
+from sfmaudit.train.scale_calibration import errors, fit_lad
+
+ENTRY = GeometryEntry(Path("geometry.onnx"), "0" * 64, 36, 16)
+
+
+def test_without_a_calibration_the_scale_is_the_heads_times_the_spacing():
+    relative, radius = np.array([0.5, 1.0, 2.0]), np.array([10.0, 20.0, 40.0])
+    assert np.allclose(calibrated(relative, radius, 1000.0, ENTRY), relative * radius)
+    cal = replace(ENTRY, scale_calibration=(-4.0, 0.3, 0.6))
+    assert np.allclose(calibrated(relative, radius, None, cal), relative * radius)  # no side
+
+
+def test_the_calibration_follows_its_formula_and_scales_with_the_image():
+    cal = replace(ENTRY, scale_calibration=(-4.0, 0.3, 0.6))
+    relative, radius = np.array([0.5, 1.0, 2.0]), np.array([10.0, 20.0, 40.0])
+    got = calibrated(relative, radius, 1000.0, cal)
+    want = 1000.0 * 2 ** (-4.0 + 0.3 * np.log2(radius / 1000.0) + 0.6 * np.log2(relative))
+    assert np.allclose(got, want)
+    # The same image at twice the resolution: twice the spacing, twice the scale.
+    assert np.allclose(calibrated(relative, 2 * radius, 2000.0, cal), 2 * got)
+
+
+def test_the_fit_recovers_the_coefficients_despite_outliers():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4000, 2))
+    y = -4.5 + 0.35 * x[:, 0] + 0.65 * x[:, 1] + rng.laplace(scale=0.1, size=4000)
+    y[:400] += 6  # a tenth of wild keypoints
+    rows = np.column_stack([y, x])
+    coef = fit_lad(rows)
+    assert np.allclose(coef, [-4.5, 0.35, 0.65], atol=0.03)
+    assert errors(rows, coef)["median_abs_octaves"] < errors(rows, None)["median_abs_octaves"]
+
+
+@pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
+def test_a_malformed_scale_calibration_is_one_line_and_exit_2(tmp_path):
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models", models)
+    manifest = json.loads((models / "manifest.json").read_text())
+    manifest["geometry"]["scale_calibration"] = {"intercept": "small", "log_spacing": 0.3}
+    (models / "manifest.json").write_text(json.dumps(manifest))
+    result = run_cli(
+        "compare", str(EXAMPLE), "--strip", "keypoints", "--models", str(models),
+        "--max-cameras", "1", "--size", "128", "--no-reid", "-o", str(tmp_path / "r"),
+    )  # fmt: skip
+    output = result.out + result.err
+    assert result.code == 2 and "scale_calibration" in output and "Traceback" not in output
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
+def test_the_head_scale_stays_a_second_hypothesis_only_where_a_calibration_ships(tmp_path):
+    from conftest import load, scan_plan
+
+    from sfmaudit.strip import StripSpec
+
+    def names(models: Path) -> set[str]:
+        sfm = load(EXAMPLE)
+        plan, _ = scan_plan(sfm, [StripSpec.parse(["keypoints"])], models_dir=models, reid=False)
+        return {a.name for a in plan.variants[0].attacks}
+
+    shipped = names(REPO / "models")
+    calibrated = load_geometry_entry(REPO / "models").scale_calibration is not None
+    assert ("patches zD+G, head scale" in shipped) == calibrated and "patches zD+G" in shipped
+    models = tmp_path / "models"
+    shutil.copytree(REPO / "models", models)
+    manifest = json.loads((models / "manifest.json").read_text())
+    manifest["geometry"].pop("scale_calibration", None)
+    (models / "manifest.json").write_text(json.dumps(manifest))
+    plain = names(models)
+    assert "patches zD+G" in plain and not any("head scale" in n for n in plain)
