@@ -27,7 +27,7 @@ from .errors import InputError
 from .interpolate import interpolate_colours
 from .keypoints import CameraKeypoints
 from .leak import GREY  # the flat guess of an attacker who knows nothing of the appearance
-from .render import Crop, FeatureMap, render, with_own_descriptors
+from .render import Crop, FeatureMap, render, with_descriptors
 from .scores import Scores, Target, score
 from .sfmmap import SfmMap
 from .viewpoints import View
@@ -88,6 +88,7 @@ class ViewContext:
     _renders: dict[int, FeatureMap] = field(default_factory=dict)
     _points: dict[tuple, tuple[FeatureMap, np.ndarray]] = field(default_factory=dict)
     _keypoints: list = field(default_factory=list)  # [] unread, [None | CameraKeypoints] read
+    _observations: list = field(default_factory=list)  # [] unread, [SfmMap.observations] read
     _pasted: dict[str, object] = field(default_factory=dict)
 
     @property
@@ -106,7 +107,10 @@ class ViewContext:
         if side not in self._renders:
             start = time.perf_counter()
             fm = render(self.sfm, self.view.camera, self.view.cam_from_world, self.view.crop(side))
-            self._renders[side] = with_own_descriptors(fm, self.sfm, self.view.image_id)
+            if self.sfm.own_descriptors is not None and self.view.image_id is not None:
+                points, _, descriptors = self.observations()
+                fm = with_descriptors(fm, points, descriptors)  # each observation's own
+            self._renders[side] = fm
             self.timings["render_s"] = self.timings.get("render_s", 0.0) + (
                 time.perf_counter() - start
             )
@@ -129,6 +133,12 @@ class ViewContext:
                 found = self.sfm.keypoints.read(self.sfm, self.view.image_id)
             self._keypoints.append(found if found is not None and len(found) else None)
         return self._keypoints[0]
+
+    def observations(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """`SfmMap.observations` of the view's registered image, read once."""
+        if not self._observations:
+            self._observations.append(self.sfm.observations(self.view.image_id))
+        return self._observations[0]
 
     def shared(self, name: str, make: Callable[[], object]) -> object:
         """A per-view intermediate (e.g. pasted patches) made once for every attack using it."""

@@ -27,7 +27,7 @@ import numpy as np
 from .errors import InputError
 from .keypoints import CameraKeypoints
 from .models import default_models_dir, file_and_sha, manifest_object, verified_session
-from .patches import PatchAttack, PatchDecoder, load_decoder_entry
+from .patches import PatchAttack, PatchDecoder, cascade_names, load_decoder_entry
 from .render import project
 from .visibility import visib_sparse
 
@@ -213,7 +213,7 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
         # guessing them adds nothing (on the room, never the best of 24 cameras by any
         # metric) and would cost the scan a third of its time (bench/results/scale.md).
         return None
-    found = _observed(sfm, ctx.view.image_id)
+    found = None if ctx.view.image_id is None else _observed(sfm, ctx.view.image_id, ctx)
     if found is None:
         found = _projected(ctx)
     points, xy, descriptors = found
@@ -223,25 +223,17 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     return CameraKeypoints(xy, attack.head.frames(xy, descriptors, side), descriptors)
 
 
-def _observed(sfm, image_id: int | None) -> tuple[np.ndarray, ...] | None:
-    """(point indices, observed positions, descriptors) of a registered image's observations,
-    or None. Each observation's own descriptor where the release ships it (it was computed
-    on this very image), else its point's."""
-    image = sfm.images.get(image_id) if image_id is not None else None
+def _observed(sfm, image_id: int, ctx=None) -> tuple[np.ndarray, ...] | None:
+    """(point indices, observed positions, descriptors) of a registered image's observations
+    (`SfmMap.observations`: each observation's own descriptor where the release ships it; read
+    once per view through `ctx`), or None."""
+    image = sfm.images.get(image_id)
     if image is None or image.points2D_xy is None:
         return None
-    elements = np.flatnonzero(np.asarray(sfm.track_image_ids) == image_id)
-    if not len(elements):
+    points, idx, descriptors = sfm.observations(image_id) if ctx is None else ctx.observations()
+    if not len(points):
         return None
-    points = np.asarray(sfm.element_point)[elements]
-    idx = np.asarray(sfm.track_point2D_idxs)[elements]
-    xy = np.asarray(image.points2D_xy, np.float64)[idx]
-    descriptors = np.array(sfm.descriptors[points])
-    own = None if sfm.own_descriptors is None else sfm.own_descriptors.read(image_id, idx)
-    if own is not None:
-        shipped = own.any(1)  # a zeroed row is one the release did not ship
-        descriptors[shipped] = own[shipped]
-    return points, xy, descriptors
+    return points, np.asarray(image.points2D_xy, np.float64)[idx], descriptors
 
 
 def _projected(ctx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -264,7 +256,7 @@ def inferred_attacks(ctx) -> list:
     if found is None:
         return []
     head, decoder = found
-    cascades = {a.attrs: a.name for a in (main, *ctx.subsets) if a.cascade is not None}
+    cascades = cascade_names((main, *ctx.subsets))
     wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(main.attrs)]
     scales = (True, False) if head.entry.scale_calibration is not None else (True,)
     return [

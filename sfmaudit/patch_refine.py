@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import InputError
 from .models import default_models_dir, file_and_sha, manifest_object, verified_session
-from .patches import PRIOR, Pasted, PatchAttack, blend
+from .patches import PRIOR, Pasted, PatchAttack, blend, cascade_names
 
 PATCH_REFINE_KEY = "patch_refine"
 CHANNELS = 12  # base RGB, patch mean RGB, coverage, colour shipped, shapes true, subset RGB
@@ -202,7 +202,6 @@ def patch_refine_attacks(ctx) -> list:
     net = open_patch_refine(ctx.models_dir, max(1, ctx.threads)) if sources else None
     if net is None:
         return []
-    ran = [a for a in (ctx.main, *ctx.subsets) if getattr(a, "cascade", None) is not None]
-    cascades = {a.attrs: a.name for a in ran}
+    cascades = cascade_names((ctx.main, *ctx.subsets))
     colourless = lambda s: cascades.get(tuple(x for x in s.attrs if x != "C"))  # noqa: E731
     return [PatchRefineAttack(s, net, colourless(s) if "C" in s.attrs else None) for s in sources]

@@ -174,10 +174,16 @@ class PatchAttack:
         return None if pasted is None else blend(self.base_image(ctx), pasted)
 
 
+def cascade_names(attacks) -> dict[tuple[str, ...], str]:
+    """The name of each attribute set's cascade among `attacks` (a variant's own and its
+    subsets'): what patch attacks paste on, and what the patch RefineNet also reads."""
+    return {a.attrs: a.name for a in attacks if a.cascade is not None}
+
+
 def patch_attacks(target, attack, subsets, decoder: PatchDecoder | None) -> tuple[PatchAttack, ...]:
     """The release-setting attacks a variant allows: with and without colour, when it has both."""
     if decoder is None or target.keypoints is None or "D" not in attack.attrs:
         return ()
-    cascades = {a.attrs: a.name for a in (attack, *subsets) if a.cascade is not None}
+    cascades = cascade_names((attack, *subsets))
     wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(attack.attrs)]
     return tuple(PatchAttack(a, decoder, cascades.get(a)) for a in wanted)

@@ -488,25 +488,18 @@ def render(
     return out
 
 
-def with_own_descriptors(fm: FeatureMap, sfm: SfmMap, image_id: int | None) -> FeatureMap:
-    """`fm` with each point that registered image `image_id` observes holding that observation's
-    own descriptor (computed on this very image) where the map ships it, not its point's one."""
-    own = sfm.own_descriptors
-    if fm.sift is None or own is None or image_id is None:
+def with_descriptors(fm: FeatureMap, points: np.ndarray, rows: np.ndarray) -> FeatureMap:
+    """`fm` with the pixels that show `points` holding their `rows` of descriptors (a point
+    listed twice: its first row)."""
+    if fm.sift is None or not len(points):
         return fm
-    elements = np.flatnonzero(np.asarray(sfm.track_image_ids) == image_id)
-    rows = own.read(image_id, np.asarray(sfm.track_point2D_idxs)[elements])
-    if rows is None:
-        return fm
-    shipped = rows.any(1)  # a zeroed row is one the release did not ship
-    points = np.asarray(sfm.element_point)[elements][shipped]
     order = np.argsort(points, kind="stable")
     flat = fm.point_index.ravel()
     pixels = np.flatnonzero(flat >= 0)
-    at = np.searchsorted(points[order], flat[pixels]).clip(0, max(len(points) - 1, 0))
-    hit = points[order][at] == flat[pixels] if len(points) else np.zeros(len(pixels), bool)
+    at = np.searchsorted(points[order], flat[pixels]).clip(0, len(points) - 1)
+    hit = points[order][at] == flat[pixels]
     sift = fm.sift.reshape(-1, fm.sift.shape[-1]).copy()
-    sift[pixels[hit]] = rows[shipped][order[at[hit]]]
+    sift[pixels[hit]] = rows[order[at[hit]]]
     return replace(fm, sift=sift.reshape(fm.sift.shape))
 
 

@@ -95,6 +95,22 @@ class SfmMap:
             release(out[lo:hi])
         return frozen(out)
 
+    def observations(self, image_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(point indices, keypoint indices, descriptors) of image `image_id`'s observations,
+        each descriptor the observation's own where the map ships it (computed on this very
+        image), else its point's; None for a map without descriptors."""
+        elements = np.flatnonzero(np.asarray(self.track_image_ids) == image_id)
+        points = np.asarray(self.element_point)[elements]
+        idx = np.asarray(self.track_point2D_idxs)[elements]
+        if self.descriptors is None:
+            return points, idx, None
+        descriptors = np.array(self.descriptors[points])
+        own = None if self.own_descriptors is None else self.own_descriptors.read(image_id, idx)
+        if own is not None:
+            shipped = own.any(1)  # a zeroed row is one the release did not ship
+            descriptors[shipped] = own[shipped]
+        return points, idx, descriptors
+
     @property
     def attributes(self) -> tuple[str, ...]:
         """Point attributes present, in channel order: z always, D (SIFT), C (colour)."""

@@ -291,12 +291,18 @@ def test_paper_setting_guesses_shapes_for_each_observations_own_descriptor():
 
 
 def test_a_registered_cameras_feature_map_holds_its_own_observations_descriptors():
-    from sfmaudit.render import render_image, with_own_descriptors
+    from sfmaudit.attack import ViewContext
+    from sfmaudit.render import render_image
+    from sfmaudit.viewpoints import View
 
     sfm = strip(load(EXAMPLE), StripSpec.parse(["keypoints"]))
     image_id = next(iter(sfm.images))
+    image = sfm.images[image_id]
+    camera = sfm.cameras[image.camera_id]
+    view = View(0, image.name, "registered", camera, image.cam_from_world, image_id)
+    rendered = lambda v: ViewContext(sfm, v, 128, None, None, {}, ()).rendered(128)  # noqa: E731
     plain = render_image(sfm, image_id, 128)
-    fm = with_own_descriptors(plain, sfm, image_id)
+    fm = rendered(view)
     _, want = _own_rows(load(EXAMPLE), image_id)
     points = sfm.element_point[sfm.track_image_ids == image_id]
     seen = fm.point_index[fm.valid]
@@ -308,7 +314,9 @@ def test_a_registered_cameras_feature_map_holds_its_own_observations_descriptors
     assert all(own)
     # Points the camera did not observe keep their point's descriptor.
     assert np.array_equal(fm.sift[fm.valid][~observed], plain.sift[plain.valid][~observed])
-    assert with_own_descriptors(plain, sfm, None) is plain
+    # The same pose as a virtual view: no observations, the render as it is.
+    virtual = rendered(replace(view, kind="virtual", image_id=None))
+    assert np.array_equal(virtual.sift, plain.sift)
 
 
 @pytest.mark.skipif(load_decoder_entry(REPO / "models") is None, reason="no decoder shipped")
