@@ -47,6 +47,8 @@ VARIANTS = {  # label -> (strip items, keep)
     "z+C": (("sift",), 1.0),
     "z": (("color", "sift"), 1.0),
     "z+D+C 20 %": (("keypoints",), 0.2),
+    "bound z+D+C+K observed": (("unmatched",), 1.0),
+    "bound z+D+K observed": (("color", "unmatched"), 1.0),
 }
 LEVELS = ("cascades", "+ inferred patches", "all")
 

@@ -437,16 +437,43 @@ def decoder(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
 @click.option("--lr", default=1e-3, show_default=True)
 @click.option("--seed", default=0, show_default=True)
 @click.option("--threads", default=1, show_default=True)
-def orient(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
+@click.option("--maps", default="", help="Comma-separated map keypoint sets (train map-keypoints).")
+@click.option("--val-maps", default="", help="Comma-separated held-out map keypoint sets.")
+@click.option("--map-fraction", default=0.5, show_default=True, help="Share of map batches.")
+@click.option("--schedule-from", default=0, show_default=True, help="Cosine schedule's start.")
+def orient(run_dir: Path, train_sets: str, val_sets: str, maps: str, val_maps: str, **o) -> None:
     """Train the keypoint-geometry head (orientation and scale from the neighbourhood)."""
     from .orient import OrientConfig, fit_orient
 
     paths = lambda text: [Path(p) for p in _names(text)]  # noqa: E731
-    for p in paths(train_sets) + paths(val_sets):
+    for p in paths(train_sets) + paths(val_sets) + paths(maps) + paths(val_maps):
         if not p.is_file():
             raise InputError(p, "no such keypoint set (run `sfmaudit train keypoints`)")
-    best = fit_orient(paths(train_sets), paths(val_sets), run_dir, OrientConfig(**o))
+    cfg = OrientConfig(**o)
+    best = fit_orient(
+        paths(train_sets), paths(val_sets), run_dir, cfg, paths(maps), paths(val_maps)
+    )
     click.echo(json.dumps(best))
+
+
+@train.command(name="map-keypoints")
+@click.argument("cache_dir", type=DIR)
+@click.option("--scenes", required=True, help="Comma-separated scenes built with --keep-project.")
+@click.option("--out", type=DIR, default=None, help="Default: CACHE_DIR/_mapkeypoints.")
+def map_keypoints_cmd(cache_dir: Path, scenes: str, out: Path | None) -> None:
+    """Write each scene's observed keypoints with their true shapes, for `train orient --maps`."""
+    import numpy as np
+
+    from .map_keypoints import write_map_keypoints
+
+    for scene in _names(scenes):
+        if not (cache_dir / scene / "project").is_dir():
+            raise InputError(cache_dir / scene, "no project (train build --keep-project)")
+    for path in write_map_keypoints(
+        cache_dir, list(_names(scenes)), out or cache_dir / "_mapkeypoints"
+    ):
+        with np.load(path) as z:
+            click.echo(f"{path}: {len(z['counts'])} images, {len(z['keypoints']):,} keypoints")
 
 
 # What the shipped head was trained on (`train keypoints` sets of ../shared/data/single).

@@ -242,6 +242,14 @@ class OrientConfig:
     threads: int = 1
     scale_weight: float = 0.5
     eval_every: int = 250
+    map_fraction: float = 0.5  # share of batches from map keypoint sets, where any are given
+    schedule_from: int = 0  # the cosine schedule runs from this step (a fine-tune's start)
+
+
+# What an orientation degree is worth against an octave of scale when picking the best
+# checkpoint on maps: on the bundled room the true orientation (9 degrees off before) bought
+# .04 SSIM and the true scale (0.4 octaves off) .065 (train/README.md, the geometry head).
+DEG_PER_OCTAVE = 36.0
 
 
 def evaluate(net: OrientNet, batches: list[tuple]) -> dict[str, float]:
@@ -263,13 +271,24 @@ def evaluate(net: OrientNet, batches: list[tuple]) -> dict[str, float]:
     }
 
 
-def fit_orient(train: list[Path], val: list[Path], run_dir: Path, cfg: OrientConfig) -> dict:
-    """Train (resuming from run_dir/last.pt), checkpointing and logging as it goes."""
+def fit_orient(
+    train: list[Path],
+    val: list[Path],
+    run_dir: Path,
+    cfg: OrientConfig,
+    maps: list[Path] = (),
+    val_maps: list[Path] = (),
+) -> dict:
+    """Train (resuming from run_dir/last.pt), checkpointing and logging as it goes; with
+    `maps` (`train map-keypoints` sets) a share of batches comes from maps' observed keypoints
+    and the best checkpoint is the one whose geometry errs least on `val_maps`."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     run_dir.mkdir(parents=True, exist_ok=True)
     train_photos, val_photos = Photos.load(train), Photos.load(val)
+    map_photos = Photos.load(list(maps)) if maps else None
     val_batches = fixed_batches(val_photos, 12345, 16, 256)
+    map_batches = fixed_batches(Photos.load(list(val_maps)), 12345, 16, 256) if val_maps else None
     net = OrientNet(cfg.embed, cfg.hidden)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     step, best = 0, None
@@ -280,14 +299,42 @@ def fit_orient(train: list[Path], val: list[Path], run_dir: Path, cfg: OrientCon
         if "optim" in state:
             opt.load_state_dict(state["optim"])
         step, best = state["step"], state.get("best")
-    rng = np.random.default_rng([cfg.seed, step])
     log = (run_dir / "log.jsonl").open("a")
     start = time.time()
+
+    def checkpoint() -> None:
+        """Evaluate, log, keep the best and the last state."""
+        nonlocal best
+        metrics = evaluate(net, val_batches)
+        if map_batches is not None:
+            on_maps = evaluate(net, map_batches)
+            metrics |= {f"map_{k}": v for k, v in on_maps.items()}
+            metrics["cost"] = (
+                on_maps["median_deg"] + DEG_PER_OCTAVE * on_maps["scale_median_octaves"]
+            )
+        record = {"step": step, "s": round(time.time() - start, 1)}
+        log.write(json.dumps(record | metrics) + "\n")
+        log.flush()
+        key = "cost" if "cost" in metrics else "median_deg"
+        if best is None or key not in best or metrics[key] < best[key]:
+            best = metrics | {"step": step}
+            torch.save({"model": net.state_dict(), "step": step}, run_dir / "best.pt")
+        state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
+        state |= {"best": best, "config": asdict(cfg)}
+        state |= {"maps": [p.stem for p in maps], "val_maps": [p.stem for p in val_maps]}
+        torch.save(state, run_dir / "tmp.pt")
+        (run_dir / "tmp.pt").replace(last)
+
+    if map_batches is not None and (best is None or "cost" not in best):
+        checkpoint()  # the starting point, measured on maps: a fine-tune has to beat it
+    rng = np.random.default_rng([cfg.seed, step])
+    span = max(cfg.steps - cfg.schedule_from, 1)
     while step < cfg.steps:
-        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step / cfg.steps, 1.0)))
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * min((step - cfg.schedule_from) / span, 1.0)))
         for g in opt.param_groups:
             g["lr"] = max(lr, cfg.lr * 0.02)
-        c, n, o, a, s = sample_batch(train_photos, rng, cfg.batch)
+        source = map_photos if map_photos and rng.random() < cfg.map_fraction else train_photos
+        c, n, o, a, s = sample_batch(source, rng, cfg.batch)
         # fp32: bf16 autocast is ~10x slower than fp32 on CPUs without AMX (this EPYC).
         logits, log_scale = net(c, n, o)
         loss_a = -(soft_target(a) * torch.log_softmax(logits.float(), -1)).sum(-1).mean()
@@ -298,18 +345,7 @@ def fit_orient(train: list[Path], val: list[Path], run_dir: Path, cfg: OrientCon
         opt.step()
         step += 1
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            metrics = evaluate(net, val_batches)
-            record = {"step": step, "loss": float(loss), "s": round(time.time() - start, 1)}
-            log.write(json.dumps(record | metrics) + "\n")
-            log.flush()
-            state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
-            if best is None or metrics["median_deg"] < best["median_deg"]:
-                best = metrics | {"step": step}
-                torch.save({"model": net.state_dict(), "step": step}, run_dir / "best.pt")
-            state["best"] = best
-            state["config"] = asdict(cfg)
-            torch.save(state, run_dir / "tmp.pt")
-            (run_dir / "tmp.pt").replace(last)
+            checkpoint()
     return best or {}
 
 
@@ -353,6 +389,8 @@ def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None
         state = torch.load(last, weights_only=False, map_location="cpu")
         record["best"] = record["best"] or state.get("best")
         record["config"] = state.get("config") or record["config"]
+        if state.get("maps"):  # a fine-tune on maps' observed keypoints
+            sets = (sets or {}) | {"maps": state["maps"], "map_validation": state["val_maps"]}
     path = models_dir / "geometry.onnx"
     rng = np.random.default_rng(0)
     n, k = 37, NEIGHBOURS

@@ -19,23 +19,16 @@ import numpy as np
 
 from ..geometry import CALIBRATION_TERMS, GeometryHead, neighbourhoods, open_geometry
 from ..keypoints import frame_scales
-from ..sfmmap import load_map
-from ..source import open_source
+from .map_keypoints import observed_views
 
 
 def scene_rows(project: Path, images: Path, head: GeometryHead, cameras: int) -> np.ndarray:
     """(n, 3) per observed keypoint of the first `cameras` cameras holding true shapes:
     log2(true scale / side), log2(spacing / side), log2(head's scale / spacing)."""
-    with open_source(str(project), None, images, progress=False) as source:
-        sfm = load_map(source, 0)
     rows = []
-    for image_id in sorted(sfm.images):
-        found = sfm.keypoints.read(sfm, image_id) if sfm.keypoints else None
-        observed = None if found is None else found.observed(sfm, image_id)
-        if observed is None or len(observed) <= 2 * head.entry.neighbours:
+    for _, side, observed in observed_views(project, images):
+        if len(observed) <= 2 * head.entry.neighbours:
             continue
-        camera = sfm.cameras[sfm.images[image_id].camera_id]
-        side = float(max(camera.width, camera.height))
         _, _, spacing = neighbourhoods(observed.xy, head.entry.neighbours)
         guessed = frame_scales(head.frames(observed.xy, observed.descriptors))  # uncalibrated
         true = frame_scales(observed.frames)

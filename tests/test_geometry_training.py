@@ -1,0 +1,64 @@
+"""Training the geometry head on maps' observed keypoints (`train map-keypoints`, `--maps`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import EXAMPLE, run_cli
+
+from sfmaudit.keypoints import affine_frames
+
+torch = pytest.importorskip("torch")
+
+from sfmaudit.train.map_keypoints import map_keypoint_set, observed_views  # noqa: E402
+from sfmaudit.train.orient import OrientConfig, fit_orient  # noqa: E402
+
+
+def test_a_map_keypoint_set_holds_each_observed_keypoints_true_shape(tmp_path):
+    path = map_keypoint_set(EXAMPLE, EXAMPLE / "images", tmp_path / "room.npz")
+    views = list(observed_views(EXAMPLE, EXAMPLE / "images"))
+    with np.load(path) as z:
+        counts, kp, desc, sides = z["counts"], z["keypoints"], z["descriptors"], z["sides"]
+    assert list(counts) == [len(v) for _, _, v in views]
+    first = views[0][2]
+    np.testing.assert_allclose(affine_frames(kp[: counts[0]]), first.frames, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(kp[: counts[0], :2], first.xy, atol=1e-3)
+    np.testing.assert_array_equal(desc[: counts[0]], first.descriptors)
+    assert sides[0] == views[0][1] > 0
+
+
+def _keypoint_set(path: Path, photos: int, per: int, seed: int) -> Path:
+    """A random keypoint set in `train keypoints`' layout."""
+    rng = np.random.default_rng(seed)
+    n = photos * per
+    kp = np.column_stack(
+        [rng.uniform(0, 300, (n, 2)), rng.uniform(1, 8, n), rng.uniform(-np.pi, np.pi, n)]
+    )
+    desc = rng.integers(0, 120, (n, 128)).astype(np.uint8)
+    np.savez(path, counts=np.full(photos, per), keypoints=kp.astype(np.float32), descriptors=desc)
+    return path
+
+
+def test_a_fine_tune_on_maps_must_beat_its_measured_start(tmp_path):
+    photos = _keypoint_set(tmp_path / "photos.npz", 6, 40, 0)
+    maps = _keypoint_set(tmp_path / "maps.npz", 4, 30, 1)
+    cfg = OrientConfig(steps=3, batch=32, embed=8, hidden=8, eval_every=1, schedule_from=0)
+    best = fit_orient([photos], [photos], tmp_path / "run", cfg, [maps], [maps])
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [0, 1, 2, 3]  # step 0: the start, measured on maps
+    costs = [r["cost"] for r in log]
+    assert best["cost"] == min(costs) and best["step"] == log[int(np.argmin(costs))]["step"]
+    cost = log[0]["map_median_deg"] + 36.0 * log[0]["map_scale_median_octaves"]
+    assert log[0]["cost"] == pytest.approx(cost)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert state["maps"] == ["maps"] and state["step"] == 3
+
+
+def test_map_keypoints_without_a_project_is_one_line_and_exit_2(tmp_path):
+    (tmp_path / "scene").mkdir()
+    result = run_cli("train", "map-keypoints", tmp_path, "--scenes", "scene")
+    assert result.code == 2
+    assert "no project" in result.err and len(result.err.strip().splitlines()) == 1
