@@ -86,7 +86,8 @@ def main() -> None:
 
             paste_ssim = (crop, decoder(kp.descriptors), base, target)
             true_a, true_s = angle_scale(kp.frames)
-            pred_a, pred_s = angle_scale(head.frames(kp.xy, kp.descriptors))
+            side = max(view.camera.width, view.camera.height)
+            pred_a, pred_s = angle_scale(head.frames(kp.xy, kp.descriptors, side))
             error = np.degrees(np.abs((pred_a - true_a + np.pi) % (2 * np.pi) - np.pi))
             octaves = np.median(np.abs(np.log2(pred_s / true_s)))
             cells = [

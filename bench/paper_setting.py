@@ -61,11 +61,15 @@ def level_of(name: str) -> int:
     return 1 if first.startswith("patches") else 0
 
 
-def reads(name: str) -> set[str]:
-    """The attributes an attack reads, from its name ('cascade zD+G' -> z, D, G; a composite
-    'patches zD+G, colour of cascade zDC' also reads C)."""
+def reads(name: str, inferred: bool = False) -> set[str]:
+    """The map attributes an attack reads, from its name ('cascade zD+G' -> z, D; a composite
+    'patches zD+G, colour of cascade zDC' also reads C). G, keypoint geometry inferred from
+    the descriptors and their layout, is computed from D, not read from the map: it counts
+    only with `inferred` (the stricter count, which also asks the inferred-geometry attack
+    to beat the plain cascade reading the same attributes)."""
     word = name.split(",")[0].split()[-1] if name != "interpolation" else "zC"
-    return set(word.replace("+", "")) | ({"C"} if ", colour of " in name else set())
+    found = set(word.replace("+", "")) | ({"C"} if ", colour of " in name else set())
+    return found if inferred else found - {"G"}
 
 
 def camera_rows(summary: dict) -> dict[str, list[dict]]:
@@ -88,13 +92,13 @@ def best(attacks: dict[str, float], level: int) -> float:
     return max(v for k, v in attacks.items() if level_of(k) <= level)
 
 
-def beaten(cam: dict) -> tuple[bool, bool]:
+def beaten(cam: dict, inferred: bool = False) -> tuple[bool, bool]:
     """Whether the best attack reading every attribute of the variant loses to one reading
     fewer, and whether a flat guess beats every attack."""
     attacks = cam["attacks"]
-    most = max((reads(k) for k in attacks), key=len)
-    full = max(v for k, v in attacks.items() if reads(k) == most)
-    subsets = [v for k, v in attacks.items() if reads(k) < most]
+    most = max((reads(k, inferred) for k in attacks), key=len)
+    full = max(v for k, v in attacks.items() if reads(k, inferred) == most)
+    subsets = [v for k, v in attacks.items() if reads(k, inferred) < most]
     return bool(subsets) and max(subsets) > full, cam["flat"] > max(attacks.values())
 
 
@@ -158,9 +162,12 @@ def report(per_scene: dict[str, dict[str, list[dict]]], args, wall: float) -> tu
     subset = [beaten(c)[0] for c in paper]
     flat = [beaten(c)[1] for c in paper]
     share = 1 - float(np.mean(subset))
+    strict = 1 - float(np.mean([beaten(c, inferred=True)[0] for c in paper]))
     targets.append(
-        (f"the attack reading all of a variant's attributes beats every attack reading fewer "
-         f"on >= 90 % of paper-setting cameras: {share:.0%} ({len(paper)} camera-variants)",
+        (f"the best attack reading all of a variant's attributes beats every attack reading "
+         f"fewer of them (z+D, z+C, z) on >= 90 % of paper-setting cameras: {share:.0%} "
+         f"({len(paper)} camera-variants; counting inferred geometry as an attribute too, "
+         f"so that the plain cascade z+D+C is a subset of the one with patches: {strict:.0%})",
          share >= 0.9)
     )  # fmt: skip
     lines += ["", "## Targets (issue 23)", ""]

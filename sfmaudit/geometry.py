@@ -111,24 +111,31 @@ class GeometryHead:
     def __init__(self, entry: GeometryEntry, threads: int = 1):
         self.entry = entry
         self.session = verified_session(entry.path, entry.sha256, threads, "geometry model")
+        # A head fine-tuned on maps also reads how sparse its neighbourhood is in the image.
+        self.reads_spacing = "spacing" in {i.name for i in self.session.get_inputs()}
 
     def frames(
-        self, xy: np.ndarray, descriptors: np.ndarray, side: float | None = None
+        self, xy: np.ndarray, descriptors: np.ndarray, side: float, calibrate: bool = True
     ) -> np.ndarray:
-        """(N, 2, 2) COLMAP keypoint shapes for points at `xy` (pixels) with `descriptors`;
-        `side`: the image's long side (pixels), for the scale calibration where one ships."""
+        """(N, 2, 2) COLMAP keypoint shapes for points at `xy` (pixels) with `descriptors` in
+        an image whose long side is `side` pixels; the scale through the entry's calibration
+        where one ships and `calibrate`, else the head's own."""
         k = self.entry.neighbours
         idx, offsets, radius = neighbourhoods(xy, k)
         d = descriptors.astype(np.float32)
+        spacing = np.log2(radius / side).astype(np.float32)
         logits, log_scale = [], []
         for i in range(0, len(xy), BATCH):
             rows = slice(i, i + BATCH)
             feeds = {"centre": d[rows], "neighbours": d[idx[rows]], "offsets": offsets[rows]}
+            if self.reads_spacing:
+                feeds["spacing"] = spacing[rows]
             out = self.session.run(None, feeds)
             logits.append(out[0])
             log_scale.append(out[1])
         angle = decode_angles(np.concatenate(logits))
-        scale = calibrated(np.exp(np.concatenate(log_scale)), radius, side, self.entry)
+        relative = np.exp(np.concatenate(log_scale))
+        scale = calibrated(relative, radius, side if calibrate else None, self.entry)
         c, s = np.cos(angle) * scale, np.sin(angle) * scale
         return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)
 
@@ -219,8 +226,9 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     points, xy, descriptors = found
     if len(points) <= attack.head.entry.neighbours:
         return None
-    side = max(ctx.view.camera.width, ctx.view.camera.height) if attack.calibrated else None
-    return CameraKeypoints(xy, attack.head.frames(xy, descriptors, side), descriptors)
+    side = max(ctx.view.camera.width, ctx.view.camera.height)
+    frames = attack.head.frames(xy, descriptors, side, attack.calibrated)
+    return CameraKeypoints(xy, frames, descriptors)
 
 
 def _observed(sfm, image_id: int, ctx=None) -> tuple[np.ndarray, ...] | None:

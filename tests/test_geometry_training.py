@@ -62,3 +62,39 @@ def test_map_keypoints_without_a_project_is_one_line_and_exit_2(tmp_path):
     result = run_cli("train", "map-keypoints", tmp_path, "--scenes", "scene")
     assert result.code == 2
     assert "no project" in result.err and len(result.err.strip().splitlines()) == 1
+
+
+def test_a_head_reading_the_spacing_starts_as_the_head_it_extends():
+    from sfmaudit.train.orient import OrientNet, load_weights
+
+    torch.manual_seed(0)
+    plain, wide = OrientNet(8, 8), OrientNet(8, 8, spacing=True)
+    assert load_weights(wide, plain.state_dict()) and not load_weights(plain, plain.state_dict())
+    c, n = torch.randint(0, 120, (5, 128)), torch.randint(0, 120, (5, 16, 128))
+    o = torch.randn(5, 16, 2)
+    with torch.no_grad():
+        want = plain(c, n, o)
+        got = wide(c, n, o, torch.tensor([-9.0, -7, -5, -3, -1]))
+    for a, b in zip(want, got, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_an_exported_spacing_head_scales_with_how_sparse_its_keypoints_are(tmp_path):
+    from sfmaudit.geometry import GeometryHead, load_geometry_entry
+    from sfmaudit.train.orient import OrientNet, export_geometry
+
+    torch.manual_seed(0)
+    net = OrientNet(8, 8, spacing=True)
+    torch.nn.init.normal_(net.spacing[-1].weight)  # trained: the spacing moves the scale
+    config = {"embed": 8, "hidden": 8, "steps": 7, "spacing": True}
+    torch.save({"model": net.state_dict(), "step": 7, "config": config}, tmp_path / "best.pt")
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "manifest.json").write_text("{}")
+    entry = export_geometry(tmp_path / "best.pt", models)
+    assert "spacing" in entry["inputs"] and entry["parity_max_abs_diff"] < 1e-4
+    head = GeometryHead(load_geometry_entry(models))
+    rng = np.random.default_rng(0)
+    xy, desc = rng.uniform(0, 200, (60, 2)), rng.integers(0, 120, (60, 128)).astype(np.uint8)
+    small, large = (head.frames(xy, desc, side) for side in (400.0, 1600.0))
+    assert head.reads_spacing and not np.allclose(small, large)

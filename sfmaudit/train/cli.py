@@ -441,6 +441,7 @@ def decoder(run_dir: Path, train_sets: str, val_sets: str, **o) -> None:
 @click.option("--val-maps", default="", help="Comma-separated held-out map keypoint sets.")
 @click.option("--map-fraction", default=0.5, show_default=True, help="Share of map batches.")
 @click.option("--schedule-from", default=0, show_default=True, help="Cosine schedule's start.")
+@click.option("--spacing", is_flag=True, help="Also read log2(spacing / image side) for the scale.")
 def orient(run_dir: Path, train_sets: str, val_sets: str, maps: str, val_maps: str, **o) -> None:
     """Train the keypoint-geometry head (orientation and scale from the neighbourhood)."""
     from .orient import OrientConfig, fit_orient

@@ -47,7 +47,9 @@ class OrientNet(nn.Module):
     image by a bin turns the scores by a bin, and the sums cost nothing per candidate.
     """
 
-    def __init__(self, embed: int = 64, hidden: int = 128, harmonics: int = HARMONICS):
+    def __init__(
+        self, embed: int = 64, hidden: int = 128, harmonics: int = HARMONICS, spacing: bool = False
+    ):
         super().__init__()
         self.harmonics, self.hidden = harmonics, hidden
         self.embed = nn.Sequential(nn.Linear(128, 256), nn.GELU(), nn.Linear(256, embed))
@@ -69,15 +71,31 @@ class OrientNet(nn.Module):
         self.scale = nn.Sequential(
             nn.Linear(hidden + embed, hidden), nn.GELU(), nn.Linear(hidden, 1)
         )
+        # The offsets are scale-free, so the scale above is relative to the spacing; a map's
+        # spacing says less about it than a photo's full set does. With `spacing` the head
+        # also reads log2(spacing / image side) and corrects its scale from it (last layer
+        # zero-initialised: a head trained without it computes the same function at first).
+        self.spacing = None
+        if spacing:
+            self.spacing = nn.Sequential(
+                nn.Linear(hidden + embed + 1, hidden), nn.GELU(), nn.Linear(hidden, 1)
+            )
+            nn.init.zeros_(self.spacing[-1].weight)
+            nn.init.zeros_(self.spacing[-1].bias)
         theta = torch.arange(BINS) * (2 * math.pi / BINS)
         m = torch.arange(1, harmonics + 1)
         basis = torch.cat([torch.cos(m[:, None] * theta), torch.sin(m[:, None] * theta)])
         self.register_buffer("basis", basis.float(), persistent=False)  # (2M, BINS)
 
     def forward(
-        self, centre: torch.Tensor, neighbours: torch.Tensor, offsets: torch.Tensor
+        self,
+        centre: torch.Tensor,
+        neighbours: torch.Tensor,
+        offsets: torch.Tensor,
+        spacing: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """centre (B, 128), neighbours (B, K, 128), offsets (B, K, 2) over the radius."""
+        """centre (B, 128), neighbours (B, K, 128), offsets (B, K, 2) over the radius;
+        spacing (B,): log2(radius / image side), read only by a head built with it."""
         b, k = neighbours.shape[:2]
         e_c = self.embed(root_sift(centre))  # (B, E)
         e_n = self.embed(root_sift(neighbours))  # (B, K, E)
@@ -108,7 +126,10 @@ class OrientNet(nn.Module):
         votes = votes.transpose(1, 2)  # (B, BINS, H)
         per_bin = torch.cat([votes, e_c[:, None].expand(b, BINS, e_c.shape[-1])], -1)
         logits = self.head(per_bin)[..., 0] + self.prior(e_c)
-        log_scale = self.scale(torch.cat([votes.mean(1), e_c], -1))[..., 0]
+        summary = torch.cat([votes.mean(1), e_c], -1)
+        log_scale = self.scale(summary)[..., 0]
+        if self.spacing is not None:
+            log_scale = log_scale + self.spacing(torch.cat([summary, spacing[:, None]], -1))[..., 0]
         return logits.float(), log_scale.float()
 
 
@@ -162,30 +183,45 @@ class Photos:
     keypoints: np.ndarray  # (M, 4) float32
     descriptors: np.ndarray  # (M, 128) uint8
     ends: np.ndarray  # (P,) cumulative counts
+    sides: np.ndarray  # (P,) each photo's long side (pixels)
 
     @classmethod
     def load(cls, paths: list[Path], min_count: int = NEIGHBOURS + 8) -> Photos:
-        """Every photo with enough keypoints from keypoint sets (`train keypoints`)."""
-        kps, descs, counts = [], [], []
+        """Every photo with enough keypoints from keypoint sets (`train keypoints`, `train
+        map-keypoints`)."""
+        kps, descs, counts, sides = [], [], [], []
         for path in paths:
             with np.load(path) as z:
                 ends = np.cumsum(z["counts"])
                 k, d = z["keypoints"], z["descriptors"]
-            for a, b in zip(ends - np.diff(ends, prepend=0), ends, strict=True):
+                side = photo_sides(z, k, ends)
+            for i, (a, b) in enumerate(zip(ends - np.diff(ends, prepend=0), ends, strict=True)):
                 if b - a >= min_count:
                     kps.append(k[a:b])
                     descs.append(d[a:b])
                     counts.append(b - a)
-        return cls(np.concatenate(kps), np.concatenate(descs), np.cumsum(counts))
+                    sides.append(side[i])
+        return cls(np.concatenate(kps), np.concatenate(descs), np.cumsum(counts), np.array(sides))
 
     def __len__(self) -> int:
         return len(self.ends)
 
     def photo(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Keypoints and descriptors of photo i."""
+        """Keypoints and descriptors of photo i (its side: `sides[i]`)."""
         a = 0 if i == 0 else int(self.ends[i - 1])
         b = int(self.ends[i])
         return self.keypoints[a:b], self.descriptors[a:b]
+
+
+def photo_sides(z, keypoints: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Each photo's long side: as a map set records it, from a photo set's sizes, or (a set
+    without either) the extent of its keypoints."""
+    if "sides" in z:
+        return z["sides"].astype(np.float64)
+    if "sizes" in z:
+        return z["sizes"].max(1).astype(np.float64)
+    starts = ends - np.diff(ends, prepend=0)
+    return np.array([keypoints[a:b, :2].max() + 1 for a, b in zip(starts, ends, strict=True)])
 
 
 def neighbourhoods(xy: np.ndarray, k: int = NEIGHBOURS) -> tuple[np.ndarray, np.ndarray]:
@@ -202,10 +238,12 @@ def neighbourhoods(xy: np.ndarray, k: int = NEIGHBOURS) -> tuple[np.ndarray, np.
 
 
 def sample_batch(photos: Photos, rng: np.random.Generator, batch: int, per_photo: int = 32):
-    """A batch of neighbourhoods from random photos, each thinned to a random density."""
-    cs, ns, os_, angles, scales = [], [], [], [], []
+    """A batch of neighbourhoods from random photos, each thinned to a random density:
+    centre, neighbours, offsets, angle, log(scale / radius), log2(radius / side)."""
+    cs, ns, os_, angles, scales, spacings = [], [], [], [], [], []
     while sum(len(c) for c in cs) < batch:
-        kp, desc = photos.photo(int(rng.integers(len(photos))))
+        i = int(rng.integers(len(photos)))
+        kp, desc = photos.photo(i)
         keep = max(NEIGHBOURS + 4, int(len(kp) * rng.uniform(0.1, 1.0)))
         sub = np.sort(rng.permutation(len(kp))[:keep])
         kp, desc = kp[sub], desc[sub]
@@ -216,8 +254,10 @@ def sample_batch(photos: Photos, rng: np.random.Generator, batch: int, per_photo
         os_.append(off[pick])
         angles.append(kp[pick, 3])
         scales.append(np.log(kp[pick, 2] / radius[pick]))
+        spacings.append(np.log2(radius[pick] / photos.sides[i]))
     cat = lambda xs: torch.from_numpy(np.concatenate(xs)[:batch])  # noqa: E731
-    return cat(cs), cat(ns), cat(os_), cat(angles).float(), cat(scales).float()
+    floats = [cat(x).float() for x in (angles, scales, spacings)]
+    return cat(cs), cat(ns), cat(os_), *floats
 
 
 def fixed_batches(photos: Photos, seed: int, batches: int, batch: int) -> list[tuple]:
@@ -240,6 +280,7 @@ class OrientConfig:
     hidden: int = 128
     seed: int = 0
     threads: int = 1
+    spacing: bool = False  # the head also reads log2(spacing / side) for its scale
     scale_weight: float = 0.5
     eval_every: int = 250
     map_fraction: float = 0.5  # share of batches from map keypoint sets, where any are given
@@ -257,8 +298,8 @@ def evaluate(net: OrientNet, batches: list[tuple]) -> dict[str, float]:
     errs, serr = [], []
     net.eval()
     with torch.no_grad():
-        for c, n, o, a, s in batches:
-            logits, log_scale = net(c, n, o)
+        for c, n, o, a, s, sp in batches:
+            logits, log_scale = net(c, n, o, sp)
             errs.append(angular_error_deg(decode_angle(logits).numpy(), a.numpy()))
             serr.append(np.abs(log_scale.float().numpy() - s.numpy()) / math.log(2))
     net.train()
@@ -289,14 +330,14 @@ def fit_orient(
     map_photos = Photos.load(list(maps)) if maps else None
     val_batches = fixed_batches(val_photos, 12345, 16, 256)
     map_batches = fixed_batches(Photos.load(list(val_maps)), 12345, 16, 256) if val_maps else None
-    net = OrientNet(cfg.embed, cfg.hidden)
+    net = OrientNet(cfg.embed, cfg.hidden, spacing=cfg.spacing)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     step, best = 0, None
     last = run_dir / "last.pt"
     if last.is_file():
         state = torch.load(last, weights_only=False)
-        net.load_state_dict({k: v.float() for k, v in state["model"].items()})
-        if "optim" in state:
+        widened = load_weights(net, state["model"])
+        if "optim" in state and not widened:
             opt.load_state_dict(state["optim"])
         step, best = state["step"], state.get("best")
     log = (run_dir / "log.jsonl").open("a")
@@ -318,7 +359,8 @@ def fit_orient(
         key = "cost" if "cost" in metrics else "median_deg"
         if best is None or key not in best or metrics[key] < best[key]:
             best = metrics | {"step": step}
-            torch.save({"model": net.state_dict(), "step": step}, run_dir / "best.pt")
+            best_state = {"model": net.state_dict(), "step": step, "config": asdict(cfg)}
+            torch.save(best_state, run_dir / "best.pt")
         state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
         state |= {"best": best, "config": asdict(cfg)}
         state |= {"maps": [p.stem for p in maps], "val_maps": [p.stem for p in val_maps]}
@@ -334,9 +376,9 @@ def fit_orient(
         for g in opt.param_groups:
             g["lr"] = max(lr, cfg.lr * 0.02)
         source = map_photos if map_photos and rng.random() < cfg.map_fraction else train_photos
-        c, n, o, a, s = sample_batch(source, rng, cfg.batch)
+        c, n, o, a, s, sp = sample_batch(source, rng, cfg.batch)
         # fp32: bf16 autocast is ~10x slower than fp32 on CPUs without AMX (this EPYC).
-        logits, log_scale = net(c, n, o)
+        logits, log_scale = net(c, n, o, sp)
         loss_a = -(soft_target(a) * torch.log_softmax(logits.float(), -1)).sum(-1).mean()
         loss_s = (log_scale.float() - s).abs().mean()
         loss = loss_a + cfg.scale_weight * loss_s
@@ -349,6 +391,15 @@ def fit_orient(
     return best or {}
 
 
+def load_weights(net: OrientNet, weights: dict) -> bool:
+    """Load a checkpoint's weights into `net`; True where `net` reads the spacing and the
+    checkpoint did not (its spacing term stays at zero: the same function)."""
+    got = net.load_state_dict({k: v.float() for k, v in weights.items()}, strict=False)
+    if got.unexpected_keys or any(not k.startswith("spacing.") for k in got.missing_keys):
+        raise RuntimeError(f"checkpoint does not fit the head: {got}")
+    return bool(got.missing_keys)
+
+
 # ---------------------------------------------------------------- export
 
 
@@ -356,8 +407,9 @@ def load_orient(path: Path) -> tuple[OrientNet, dict]:
     """The net of a checkpoint (best.pt, last.pt or a compact one) and its training record."""
     state = torch.load(path, weights_only=False, map_location="cpu")
     cfg = state.get("config") or asdict(OrientConfig())
-    net = OrientNet(cfg["embed"], cfg["hidden"])
-    net.load_state_dict({k: v.float() for k, v in state["model"].items()})
+    spacing = any(k.startswith("spacing.") for k in state["model"])  # best.pt has no config
+    net = OrientNet(cfg["embed"], cfg["hidden"], spacing=spacing)
+    load_weights(net, state["model"])
     return net.eval(), {"step": state["step"], "config": cfg, "best": state.get("best")}
 
 
@@ -397,21 +449,23 @@ def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None
     centre = torch.from_numpy(rng.integers(0, 120, (n, 128)).astype(np.float32))
     neighbours = torch.from_numpy(rng.integers(0, 120, (n, k, 128)).astype(np.float32))
     offsets = torch.from_numpy(rng.normal(0, 1, (n, k, 2)).astype(np.float32))
+    inputs = {"centre": centre, "neighbours": neighbours, "offsets": offsets}
+    if net.spacing is not None:
+        inputs["spacing"] = torch.from_numpy(rng.uniform(-8, -3, n).astype(np.float32))
     with torch.no_grad():
-        want = [t.numpy() for t in net(centre, neighbours, offsets)]
+        want = [t.numpy() for t in net(*inputs.values())]
         torch.onnx.export(
             net,
-            (centre, neighbours, offsets),
+            tuple(inputs.values()),
             str(path),
-            input_names=["centre", "neighbours", "offsets"],
+            input_names=list(inputs),
             output_names=["logits", "log_scale"],
-            dynamic_axes={"centre": {0: "N"}, "neighbours": {0: "N"}, "offsets": {0: "N"}},
+            dynamic_axes={name: {0: "N"} for name in inputs},
             opset_version=17,
             dynamo=False,
         )
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feeds = {"centre": centre.numpy(), "neighbours": neighbours.numpy(), "offsets": offsets.numpy()}
-    got = session.run(None, feeds)
+    got = session.run(None, {name: t.numpy() for name, t in inputs.items()})
     diff = max(float(np.abs(a - b).max()) for a, b in zip(want, got, strict=True))
     entry = {
         "file": path.name,
@@ -424,7 +478,12 @@ def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None
             "centre": "Nx128 uint8 SIFT values as float",
             "neighbours": f"Nx{NEIGHBOURS}x128: the {NEIGHBOURS} nearest keypoints' descriptors",
             "offsets": f"Nx{NEIGHBOURS}x2: their offsets (pixels) over the median of their norms",
-        },
+        }
+        | (
+            {"spacing": "N: log2(that median / the image's long side)"}
+            if "spacing" in inputs
+            else {}
+        ),
         "outputs": {
             "logits": f"Nx{BINS}: orientation bin b at b*{360 // BINS} degrees (COLMAP angle)",
             "log_scale": "N: log(scale / the median neighbour distance)",

@@ -30,7 +30,7 @@ def scene_rows(project: Path, images: Path, head: GeometryHead, cameras: int) ->
         if len(observed) <= 2 * head.entry.neighbours:
             continue
         _, _, spacing = neighbourhoods(observed.xy, head.entry.neighbours)
-        guessed = frame_scales(head.frames(observed.xy, observed.descriptors))  # uncalibrated
+        guessed = frame_scales(head.frames(observed.xy, observed.descriptors, side, False))
         true = frame_scales(observed.frames)
         rows.append(np.column_stack([true / side, spacing / side, guessed / spacing]))
         if len(rows) == cameras:
