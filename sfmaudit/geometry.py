@@ -94,15 +94,17 @@ def neighbourhoods(xy: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.n
     return idx, (off / radius[:, None, None]).astype(np.float32), radius
 
 
-def decode_angles(logits: np.ndarray) -> np.ndarray:
-    """Angle of the circular mean over the three bins around each row's argmax."""
+def decode_angles(logits: np.ndarray, confidence: bool = False):
+    """Angle of the circular mean over the three bins around each row's argmax (and, with
+    `confidence`, those bins' probability)."""
     bins = logits.shape[1]
     p = np.exp(logits - logits.max(1, keepdims=True))
     p /= p.sum(1, keepdims=True)
     near = (p.argmax(1)[:, None] + np.arange(-1, 2)) % bins
     w = np.take_along_axis(p, near, 1)
     angle = near * (2 * np.pi / bins)
-    return np.arctan2((w * np.sin(angle)).sum(1), (w * np.cos(angle)).sum(1))
+    mean = np.arctan2((w * np.sin(angle)).sum(1), (w * np.cos(angle)).sum(1))
+    return (mean, w.sum(1)) if confidence else mean
 
 
 class GeometryHead:
@@ -120,6 +122,13 @@ class GeometryHead:
         """(N, 2, 2) COLMAP keypoint shapes for points at `xy` (pixels) with `descriptors` in
         an image whose long side is `side` pixels; the scale through the entry's calibration
         where one ships and `calibrate`, else the head's own."""
+        return self.guess(xy, descriptors, side, calibrate)[0]
+
+    def guess(
+        self, xy: np.ndarray, descriptors: np.ndarray, side: float, calibrate: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`frames` and how sure the head is of each orientation (the probability of the
+        three bins its angle is read from)."""
         k = self.entry.neighbours
         idx, offsets, radius = neighbourhoods(xy, k)
         d = descriptors.astype(np.float32)
@@ -133,11 +142,11 @@ class GeometryHead:
             out = self.session.run(None, feeds)
             logits.append(out[0])
             log_scale.append(out[1])
-        angle = decode_angles(np.concatenate(logits))
+        angle, sure = decode_angles(np.concatenate(logits), confidence=True)
         relative = np.exp(np.concatenate(log_scale))
         scale = calibrated(relative, radius, side if calibrate else None, self.entry)
         c, s = np.cos(angle) * scale, np.sin(angle) * scale
-        return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1)
+        return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1), sure
 
 
 def calibrated(
@@ -227,8 +236,11 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     if len(points) <= attack.head.entry.neighbours:
         return None
     side = max(ctx.view.camera.width, ctx.view.camera.height)
-    frames = attack.head.frames(xy, descriptors, side, attack.calibrated)
-    return CameraKeypoints(xy, frames, descriptors)
+    frames, sure = attack.head.guess(xy, descriptors, side, attack.calibrated)
+    # A patch turned the wrong way is worse than none (bench/decoder.py: random orientation
+    # .427 against .491 for the colours alone), so each weighs what the head is sure of its
+    # angle: on compare's held-out cameras the blend z+D rose .343 -> .352 (squared: .353).
+    return CameraKeypoints(xy, frames, descriptors, weights=sure)
 
 
 def _observed(sfm, image_id: int, ctx=None) -> tuple[np.ndarray, ...] | None:

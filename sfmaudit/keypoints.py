@@ -130,6 +130,7 @@ class CameraKeypoints:
     frames: np.ndarray  # (N, 2, 2) float64
     descriptors: np.ndarray  # (N, 128) uint8
     rows: np.ndarray | None = None  # (N,) keypoint (point2D) indices, when aligned with the model
+    weights: np.ndarray | None = None  # (N,) paste weights: how sure inferred shapes are
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -137,7 +138,10 @@ class CameraKeypoints:
     def select(self, keep: np.ndarray) -> CameraKeypoints:
         """The keypoints at `keep` (indices or a mask)."""
         rows = None if self.rows is None else self.rows[keep]
-        return CameraKeypoints(self.xy[keep], self.frames[keep], self.descriptors[keep], rows)
+        weights = None if self.weights is None else self.weights[keep]
+        return CameraKeypoints(
+            self.xy[keep], self.frames[keep], self.descriptors[keep], rows, weights
+        )
 
     def observed(self, sfm, image_id: int) -> CameraKeypoints:
         """Only the keypoints that the map's tracks observe in `image_id`: by point2D index
@@ -299,12 +303,14 @@ def paste_pyramid(
     support: float = SUPPORT,
     scale_power: float = SCALE_POWER,
     max_side: float = MAX_SIDE,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`paste_patches`, each patch pasted at the coarsest level where it spans <= `max_side` px.
 
     A coarse keypoint's patch holds PATCH² samples however many pixels it covers: pasting it at
     full resolution costs its area and adds nothing that upsampling a coarser paste would not.
-    Weights also take (scale / median scale) ** -scale_power, relative so zoom does not matter.
+    Weights also take (scale / median scale) ** -scale_power, relative so zoom does not matter,
+    and `weights` (N,) where given (how sure the shapes are).
     """
     h, w = shape
     acc = np.zeros((h, w, patches.shape[-1]), np.float32)
@@ -313,6 +319,8 @@ def paste_pyramid(
         return acc, weight
     scales = frame_scales(frames)
     gain = (scales / np.median(scales)) ** -scale_power
+    if weights is not None:
+        gain = gain * weights
     level = np.ceil(np.log2(np.maximum(scales * support / max_side, 1.0))).astype(int)
     level = np.minimum(level, 8)
     for lv in np.unique(level):

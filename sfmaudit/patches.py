@@ -90,7 +90,7 @@ def paste(
 ) -> Pasted:
     """The decoded patches pasted through their frames into the window of `crop`."""
     pos, frames = to_window(keypoints.xy, keypoints.frames, crop)
-    return paste_pyramid(shape, pos, frames, patches)
+    return paste_pyramid(shape, pos, frames, patches, weights=keypoints.weights)
 
 
 def blend(base: np.ndarray, pasted: Pasted) -> np.ndarray:

@@ -28,6 +28,7 @@ from sfmaudit.keypoints import (
     camera_keypoints,
     database_keypoints,
     paste_patches,
+    paste_pyramid,
     to_window,
 )
 from sfmaudit.patches import load_decoder_entry, paste_onto
@@ -416,3 +417,44 @@ def test_a_depth_visibnet_runs_once_per_view_for_every_variant():
     assert full.visibility(other) is not first
     cache.get(manifest.find("visib", "zDC")).memo.clear()
     assert np.array_equal(depth.visibility(replace(fm, sift=None, rgb=None)), first)
+
+
+def test_paste_weights_scale_each_patchs_share_and_zero_removes_it():
+    xy, frames = _keypoints(40, 64, 64)
+    patches = np.random.default_rng(1).uniform(0, 1, (40, 12, 12, 3)).astype(np.float32)
+    acc, weight = paste_pyramid((64, 64), xy, frames, patches)
+    half_acc, half_weight = paste_pyramid((64, 64), xy, frames, patches, weights=np.full(40, 0.5))
+    np.testing.assert_allclose(half_acc, acc / 2, atol=1e-5)
+    np.testing.assert_allclose(half_weight, weight / 2, atol=1e-5)
+    _, none = paste_pyramid((64, 64), xy, frames, patches, weights=np.zeros(40))
+    assert not none.any()
+    keep = (np.arange(40) < 20).astype(float)
+    _, some = paste_pyramid((64, 64), xy, frames, patches, weights=keep)
+    assert 0 < some.sum() < weight.sum()
+
+
+def test_the_heads_confidence_is_the_mass_of_the_bins_its_angle_is_read_from():
+    from sfmaudit.geometry import decode_angles
+
+    logits = np.zeros((2, 36))
+    logits[0, 9] = 50.0  # sure: bin 9, 90 degrees
+    angle, sure = decode_angles(logits, confidence=True)
+    assert angle[0] == pytest.approx(np.pi / 2) and sure[0] == pytest.approx(1.0)
+    assert sure[1] == pytest.approx(3 / 36)  # uniform: the three bins' share
+    assert np.array_equal(decode_angles(logits), angle)
+
+
+@pytest.mark.skipif(not (REPO / "models" / "geometry.onnx").is_file(), reason="no geometry head")
+def test_the_head_is_surer_of_some_observations_than_of_others():
+    from sfmaudit.geometry import _observed, open_geometry
+
+    head, _ = open_geometry(REPO / "models", 1)
+    sfm = strip(load(EXAMPLE), StripSpec.parse(["keypoints"]))
+    image_id = next(iter(sfm.images))
+    _, xy, descriptors = _observed(sfm, image_id)
+    camera = sfm.cameras[sfm.images[image_id].camera_id]
+    side = max(camera.width, camera.height)
+    frames, sure = head.guess(xy, descriptors, side)
+    assert frames.shape == (len(xy), 2, 2) and np.all((sure > 3 / 36 - 1e-6) & (sure < 1 + 1e-6))
+    assert sure.std() > 0.05
+    np.testing.assert_array_equal(head.frames(xy, descriptors, side), frames)
