@@ -49,6 +49,7 @@ VARIANTS = {  # label -> (strip items, keep)
     "z+D+C 20 %": (("keypoints",), 0.2),
     "bound z+D+C+K observed": (("unmatched",), 1.0),
     "bound z+D+K observed": (("color", "unmatched"), 1.0),
+    "bound z+D+C+K observed 20 %": (("unmatched",), 0.2),
 }
 LEVELS = ("cascades", "+ inferred patches", "all")
 

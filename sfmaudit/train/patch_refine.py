@@ -201,9 +201,32 @@ def fit_patch_refine(
         if "optim" in state and not grown:  # a widened stem starts Adam and the best afresh
             opt.load_state_dict(state["optim"])
         step, best = state["step"], None if grown else state.get("best")
+        if state.get("data") != root.name:  # its record was measured on other patch data
+            best = None
     sched = lambda s: 0.5 * (1 + np.cos(np.pi * min(s / cfg.steps, 1.0)))  # noqa: E731
     start = time.time()
+
+    def checkpoint(loss: float | None) -> None:
+        """Evaluate, log, keep the best and the last state."""
+        nonlocal best
+        metrics = evaluate(net, held)
+        gain = _gain(metrics)
+        record = {"step": step, "loss": loss, "s": round(time.time() - start, 1)}
+        log.write(json.dumps(record | {"gain": gain} | metrics) + "\n")
+        log.flush()
+        if best is None or gain > best["gain"]:
+            best = metrics | {"gain": gain, "step": step}
+            keep = {"model": net.state_dict(), "step": step, "config": asdict(cfg)}
+            torch.save(keep, run_dir / "best.pt")
+        state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
+        state |= {"best": best, "config": asdict(cfg), "train": train, "val": val}
+        state["data"] = root.name
+        torch.save(state, run_dir / "tmp.pt")
+        (run_dir / "tmp.pt").replace(last)
+
     with open(run_dir / "log.jsonl", "a") as log:
+        if step and best is None:  # resumed on new data (or widened): measure the start
+            checkpoint(None)
         while step < cfg.steps:
             rng = np.random.default_rng([cfg.seed, step])
             x, y = sample_batch(views, rng, cfg.batch, cfg.crop)
@@ -218,23 +241,7 @@ def fit_patch_refine(
             opt.step()
             step += 1
             if step % cfg.eval_every == 0 or step == cfg.steps:
-                metrics = evaluate(net, held)
-                gain = _gain(metrics)
-                record = {
-                    "step": step,
-                    "loss": float(loss.detach()),
-                    "s": round(time.time() - start, 1),
-                }
-                log.write(json.dumps(record | {"gain": gain} | metrics) + "\n")
-                log.flush()
-                if best is None or gain > best["gain"]:
-                    best = metrics | {"gain": gain, "step": step}
-                    keep = {"model": net.state_dict(), "step": step, "config": asdict(cfg)}
-                    torch.save(keep, run_dir / "best.pt")
-                state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step}
-                state |= {"best": best, "config": asdict(cfg), "train": train, "val": val}
-                torch.save(state, run_dir / "tmp.pt")
-                (run_dir / "tmp.pt").replace(last)
+                checkpoint(float(loss.detach()))
     return best or {}
 
 
@@ -300,7 +307,7 @@ def compact_patch_refine(run_dir: Path, out: Path) -> None:
     net, record = load_patch_refine(run_dir / "best.pt")
     last = torch.load(run_dir / "last.pt", weights_only=False, map_location="cpu")
     state = {"model": {k: v.half() for k, v in net.state_dict().items()}, "step": record["step"]}
-    state |= {k: last.get(k) for k in ("config", "best", "train", "val")}
+    state |= {k: last.get(k) for k in ("config", "best", "train", "val", "data")}
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(state, out)
 
