@@ -9,7 +9,7 @@ sampled through exactly this matrix, so pasting its output back needs nothing el
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -174,7 +174,7 @@ def rescaled(keypoints: CameraKeypoints, scale: tuple[float, float]) -> CameraKe
         return keypoints
     s = np.asarray(scale, np.float64)
     frames = s[None, :, None] * keypoints.frames  # diag(scale) @ frame
-    return CameraKeypoints(keypoints.xy * s, frames, keypoints.descriptors, keypoints.rows)
+    return replace(keypoints, xy=keypoints.xy * s, frames=frames)
 
 
 def image_check(sfm, image_id: int, keypoints: np.ndarray, checks: Mapping) -> KeypointCheck:
