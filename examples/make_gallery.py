@@ -39,7 +39,7 @@ from sfmaudit.attack import CascadeAttack as Attack  # noqa: E402
 from sfmaudit.attack import make_attack  # noqa: E402
 from sfmaudit.cascade import SessionCache, default_models_dir, load_manifest  # noqa: E402
 from sfmaudit.errors import InputError  # noqa: E402
-from sfmaudit.geometry import InferredPatchAttack, open_geometry  # noqa: E402
+from sfmaudit.geometry import InferredPatchAttack, hypotheses, open_geometry  # noqa: E402
 from sfmaudit.patch_refine import PatchRefineAttack, open_patch_refine  # noqa: E402
 from sfmaudit.patches import PatchAttack, load_decoder_entry  # noqa: E402
 from sfmaudit.scan import Memo, image_thumb, load_view_photo, scan_view  # noqa: E402
@@ -176,13 +176,12 @@ def _attacks(sfm, models_dir: Path, size: int, threads: int):
     if entry is None or sfm.keypoints is None or full.cascade is None or not found or not refiner:
         return full, depth_sift, (), ()
     head, decoder = found
-    # The paper's setting: the points' descriptors, shapes inferred from context, at the
-    # calibrated scale and, where a calibration ships, at the head's own (as a scan tries both).
-    scales = (True, False) if head.entry.scale_calibration is not None else (True,)
+    # The paper's setting: the points' descriptors, shapes inferred from context, by each of
+    # the scan's hypotheses (calibrated scale; a second head, or the head's own scale).
     paper = []
-    for calibrated in scales:
+    for h, calibrated, name in hypotheses(head):
         inferred = InferredPatchAttack(
-            ("z", "D"), decoder, depth_sift.name, head=head, calibrated=calibrated
+            ("z", "D"), decoder, depth_sift.name, head=h, calibrated=calibrated, hypothesis=name
         )
         paper.append((inferred, PatchRefineAttack(inferred, refiner)))
     true = PatchAttack(("z", "D", "C"), decoder, full.name)

@@ -15,6 +15,12 @@ calibrate-scale` on training scenes' true shapes), the scale is instead regresse
 spacing and the head's own estimate, both relative to the image's long side: `patches zD+G`.
 The head's own scale stays as a second hypothesis (`patches zD+G, head scale`), since the
 calibration, better on most real scenes, is worse on some (the bundled synthetic room).
+
+A head fine-tuned on maps' observed keypoints, reading how sparse they are, is surer of real
+maps' orientations but has learnt their scales, and errs more on maps unlike its training
+scenes (the synthetic room: 0.45 -> 0.64 octaves). Where the manifest's entry also holds
+the head trained on photos only (`alternative`), that one is the second hypothesis, at its
+own scale: `patches zD+G, photo head`.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ class GeometryEntry:
     # log2(scale / side) = a + b log2(spacing / side) + c log2(head's scale / spacing)
     scale_calibration: tuple[float, float, float] | None = None
     meta: dict = field(default_factory=dict, compare=False, hash=False)
+    alternative: GeometryEntry | None = None  # a second head, tried at its own scale
 
     def describe(self) -> dict:
         """Facts for the report."""
@@ -57,13 +64,24 @@ class GeometryEntry:
 def load_geometry_entry(models_dir: Path | None = None) -> GeometryEntry | None:
     """The validated "geometry" entry of the manifest; None when no head is installed."""
     manifest, raw, _ = manifest_object(models_dir, GEOMETRY_KEY)
-    if raw is None:
-        return None
-    path, sha = file_and_sha(raw, GEOMETRY_KEY, manifest)
+    return None if raw is None else _entry(raw, GEOMETRY_KEY, manifest)
+
+
+def _entry(raw: dict, key: str, manifest: Path, nested: bool = False) -> GeometryEntry:
+    """One head's entry (`key` names it in errors), with its alternative unless `nested`."""
+    if not isinstance(raw, dict):
+        raise InputError(manifest, f'"{key}" must be an object')
+    path, sha = file_and_sha(raw, key, manifest)
     bins, neighbours = raw.get("bins"), raw.get("neighbours")
     if not isinstance(bins, int) or not isinstance(neighbours, int) or bins < 4 or neighbours < 2:
-        raise InputError(manifest, '"geometry" needs integer "bins" (>= 4) and "neighbours" (>= 2)')
-    return GeometryEntry(path, sha, bins, neighbours, _calibration(raw, manifest), dict(raw))
+        raise InputError(manifest, f'"{key}" needs integer "bins" (>= 4) and "neighbours" (>= 2)')
+    found = raw.get("alternative")
+    alternative = None
+    if found is not None and not nested:
+        alternative = _entry(found, f"{key}.alternative", manifest, nested=True)
+    meta = {k: v for k, v in raw.items() if k != "alternative"}
+    calibration = _calibration(raw, manifest)
+    return GeometryEntry(path, sha, bins, neighbours, calibration, meta, alternative)
 
 
 CALIBRATION_TERMS = ("intercept", "log_spacing", "log_head")
@@ -115,6 +133,7 @@ class GeometryHead:
         self.session = verified_session(entry.path, entry.sha256, threads, "geometry model")
         # A head fine-tuned on maps also reads how sparse its neighbourhood is in the image.
         self.reads_spacing = "spacing" in {i.name for i in self.session.get_inputs()}
+        self.alternative = None if entry.alternative is None else GeometryHead(entry.alternative)
 
     def frames(
         self, xy: np.ndarray, descriptors: np.ndarray, side: float, calibrate: bool = True
@@ -185,6 +204,7 @@ class InferredPatchAttack(PatchAttack):
 
     head: GeometryHead | None = None
     calibrated: bool = True  # the manifest's scale calibration (where it has none: the head's)
+    hypothesis: str = ""  # which of the scan's guesses: "" (the first), "head scale", ...
     family: str = "geometry"
     setting: str = "paper"
     stage: str = "geometry_s"
@@ -193,7 +213,7 @@ class InferredPatchAttack(PatchAttack):
     def name(self) -> str:
         """e.g. 'patches zD+G' (G: keypoint geometry inferred from the neighbourhood), or
         'patches zD+G, head scale' (the head's own scale, beside a calibrated one)."""
-        return f"patches {''.join(self.attrs)}+G" + ("" if self.calibrated else ", head scale")
+        return f"patches {''.join(self.attrs)}+G" + (f", {self.hypothesis}" * bool(self.hypothesis))
 
     @property
     def key(self) -> tuple:
@@ -278,9 +298,20 @@ def inferred_attacks(ctx) -> list:
     head, decoder = found
     cascades = cascade_names((main, *ctx.subsets))
     wanted = [a for a in (("z", "D", "C"), ("z", "D")) if set(a) <= set(main.attrs)]
-    scales = (True, False) if head.entry.scale_calibration is not None else (True,)
     return [
-        InferredPatchAttack(a, decoder, cascades.get(a), head=head, calibrated=c)
-        for c in scales
+        InferredPatchAttack(a, decoder, cascades.get(a), head=h, calibrated=c, hypothesis=name)
+        for h, c, name in hypotheses(head)
         for a in wanted
     ]
+
+
+def hypotheses(head: GeometryHead) -> list[tuple[GeometryHead, bool, str]]:
+    """The shapes a scan guesses, as (head, calibrated, name): the head through its
+    calibration, then the alternative head at its own scale where one ships, else the head's
+    own scale where a calibration ships."""
+    found = [(head, True, "")]
+    if head.alternative is not None:
+        found.append((head.alternative, False, "photo head"))
+    elif head.entry.scale_calibration is not None:
+        found.append((head, False, "head scale"))
+    return found

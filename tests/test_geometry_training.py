@@ -98,3 +98,26 @@ def test_an_exported_spacing_head_scales_with_how_sparse_its_keypoints_are(tmp_p
     xy, desc = rng.uniform(0, 200, (60, 2)), rng.integers(0, 120, (60, 128)).astype(np.uint8)
     small, large = (head.frames(xy, desc, side) for side in (400.0, 1600.0))
     assert head.reads_spacing and not np.allclose(small, large)
+
+
+def test_a_second_head_is_exported_beside_the_first_and_loaded_with_it(tmp_path):
+    from sfmaudit.geometry import GeometryHead, hypotheses, load_geometry_entry
+    from sfmaudit.train.orient import OrientNet, export_geometry
+
+    torch.manual_seed(0)
+    for name, spacing in (("maps.pt", True), ("photos.pt", False)):
+        config = {"embed": 8, "hidden": 8, "steps": 3, "spacing": spacing}
+        net = OrientNet(8, 8, spacing=spacing).state_dict()
+        torch.save({"model": net, "step": 3, "config": config}, tmp_path / name)
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "manifest.json").write_text("{}")
+    export_geometry(tmp_path / "maps.pt", models, alternative=tmp_path / "photos.pt")
+    entry = load_geometry_entry(models)
+    assert (
+        entry.path.name == "geometry.onnx" and entry.alternative.path.name == "geometry_photos.onnx"
+    )
+    head = GeometryHead(entry)
+    assert head.reads_spacing and not head.alternative.reads_spacing
+    found = [(h.entry.path.name, calibrated, name) for h, calibrated, name in hypotheses(head)]
+    assert found == [("geometry.onnx", True, ""), ("geometry_photos.onnx", False, "photo head")]

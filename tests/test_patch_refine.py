@@ -91,9 +91,9 @@ def test_the_net_over_colour_patches_also_reads_the_colourless_cascade():
         for v in plan.variants
     ]
     assert {"cascade zDC+K", "cascade zD+K"} <= set(nets[0])
-    # The calibrated scale and the head's own: two hypotheses for the paper setting.
+    # The calibrated head and a second guess (the photo head): two hypotheses.
     assert {"cascade zDC+G", "cascade zD+G"} <= set(nets[1])
-    assert {"cascade zDC+G, head scale", "cascade zD+G, head scale"} <= set(nets[1])
+    assert {"cascade zDC+G, photo head", "cascade zD+G, photo head"} <= set(nets[1])
     for found in nets:
         assert all(subset == ("cascade zD" if "zDC" in n else None) for n, subset in found.items())
     alone, _ = scan_plan(sfm, specs[1:], models_dir=REPO / "models", max_cameras=1, subsets=False)

@@ -62,7 +62,7 @@ def test_a_malformed_scale_calibration_is_one_line_and_exit_2(tmp_path):
 
 
 @pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
-def test_the_head_scale_stays_a_second_hypothesis_only_where_a_calibration_ships(tmp_path):
+def test_the_second_hypothesis_is_the_photo_head_else_the_head_scale_where_calibrated(tmp_path):
     from conftest import load, scan_plan
 
     from sfmaudit.strip import StripSpec
@@ -70,15 +70,42 @@ def test_the_head_scale_stays_a_second_hypothesis_only_where_a_calibration_ships
     def names(models: Path) -> set[str]:
         sfm = load(EXAMPLE)
         plan, _ = scan_plan(sfm, [StripSpec.parse(["keypoints"])], models_dir=models, reid=False)
-        return {a.name for a in plan.variants[0].attacks}
+        return {
+            a.name for a in plan.variants[0].attacks if type(a).__name__ == "InferredPatchAttack"
+        }
 
-    shipped = names(REPO / "models")
-    calibrated = load_geometry_entry(REPO / "models").scale_calibration is not None
-    assert ("patches zD+G, head scale" in shipped) == calibrated and "patches zD+G" in shipped
+    def variant(models: Path, change) -> Path:
+        out = tmp_path / f"models{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(models, out)
+        manifest = json.loads((out / "manifest.json").read_text())
+        change(manifest["geometry"])
+        (out / "manifest.json").write_text(json.dumps(manifest))
+        return out
+
+    shipped = load_geometry_entry(REPO / "models")
+    if shipped.alternative is None:
+        pytest.skip("no second head ships")
+    both = lambda suffix: {f"patches zD+G{suffix}", f"patches zDC+G{suffix}"}  # noqa: E731
+    assert names(REPO / "models") == both("") | both(", photo head")
+    one = variant(REPO / "models", lambda g: g.pop("alternative"))
+    assert names(one) == both("") | both(", head scale")
+    plain = variant(one, lambda g: g.pop("scale_calibration", None))
+    assert names(plain) == both("")
+
+
+@pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
+def test_a_tampered_second_head_is_one_line_and_exit_2(tmp_path):
     models = tmp_path / "models"
     shutil.copytree(REPO / "models", models)
     manifest = json.loads((models / "manifest.json").read_text())
-    manifest["geometry"].pop("scale_calibration", None)
+    if "alternative" not in manifest["geometry"]:
+        pytest.skip("no second head ships")
+    manifest["geometry"]["alternative"]["sha256"] = "0" * 64
     (models / "manifest.json").write_text(json.dumps(manifest))
-    plain = names(models)
-    assert "patches zD+G" in plain and not any("head scale" in n for n in plain)
+    result = run_cli(
+        "compare", str(EXAMPLE), "--strip", "keypoints", "--models", str(models),
+        "--max-cameras", "1", "--size", "128", "--no-reid", "-o", str(tmp_path / "r"),
+    )  # fmt: skip
+    output = result.out + result.err
+    assert result.code == 2 and "geometry" in output and "Traceback" not in output
+    assert not (tmp_path / "r").exists()

@@ -477,10 +477,6 @@ def map_keypoints_cmd(cache_dir: Path, scenes: str, out: Path | None) -> None:
             click.echo(f"{path}: {len(z['counts'])} images, {len(z['keypoints']):,} keypoints")
 
 
-# What the shipped head was trained on (`train keypoints` sets of ../shared/data/single).
-TRAIN_SETS_NOTE = "bsds500, imagenet_sample, sun_hays80, urban100 (single photos' SIFT)"
-
-
 @train.command(name="patch-refine")
 @click.argument("data_dir", type=DIR)
 @click.argument("run_dir", type=DIR)
@@ -534,12 +530,19 @@ def export_patch_refine_cmd(run_dir: Path, out: Path, size: int, compact: Path |
 @click.argument("run_dir", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--out", type=DIR, default=Path("models"), show_default=True)
 @click.option("--compact", type=click.Path(path_type=Path, dir_okay=False), default=None)
-def export_geometry_cmd(run_dir: Path, out: Path, compact: Path | None) -> None:
+@click.option(
+    "--alternative",
+    type=click.Path(path_type=Path, exists=True, dir_okay=False),
+    default=None,
+    help="A second head's checkpoint (photos only), tried at its own scale.",
+)
+def export_geometry_cmd(
+    run_dir: Path, out: Path, compact: Path | None, alternative: Path | None
+) -> None:
     """Export the best keypoint-geometry head of RUN_DIR to OUT/geometry.onnx (and compact it)."""
-    from .orient import compact_orient, export_geometry
+    from .orient import PHOTO_SETS, compact_orient, export_geometry
 
-    sets = {"train": TRAIN_SETS_NOTE, "validation": "kodak24 (held out)"}
-    entry = export_geometry(run_dir / "best.pt", out, sets)
+    entry = export_geometry(run_dir / "best.pt", out, dict(PHOTO_SETS), alternative)
     if compact is not None:
         compact_orient(run_dir, compact)
     diff = entry["parity_max_abs_diff"]

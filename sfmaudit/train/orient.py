@@ -428,9 +428,16 @@ def compact_orient(run_dir: Path, out: Path) -> None:
     torch.save(state, out)
 
 
-def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None) -> dict:
-    """`checkpoint`'s net as models_dir/geometry.onnx, recorded as the manifest's "geometry"
-    (its validation from the run's last.pt beside it, which keeps the best record)."""
+def export_geometry(
+    checkpoint: Path,
+    models_dir: Path,
+    sets: dict | None = None,
+    alternative: Path | None = None,
+    file: str = "geometry.onnx",
+) -> dict:
+    """`checkpoint`'s net as models_dir/`file`, recorded as the manifest's "geometry" (its
+    validation from the run's last.pt beside it, which keeps the best record); with
+    `alternative`, that checkpoint too (geometry_photos.onnx), as the entry's second head."""
     import onnxruntime as ort
 
     from .export_reid import sha256, write_manifest_key
@@ -443,7 +450,7 @@ def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None
         record["config"] = state.get("config") or record["config"]
         if state.get("maps"):  # a fine-tune on maps' observed keypoints
             sets = (sets or {}) | {"maps": state["maps"], "map_validation": state["val_maps"]}
-    path = models_dir / "geometry.onnx"
+    path = models_dir / file
     rng = np.random.default_rng(0)
     n, k = 37, NEIGHBOURS
     centre = torch.from_numpy(rng.integers(0, 120, (n, 128)).astype(np.float32))
@@ -494,5 +501,17 @@ def export_geometry(checkpoint: Path, models_dir: Path, sets: dict | None = None
         "validation": record["best"],
         "parity_max_abs_diff": diff,
     }
+    if file != "geometry.onnx":  # a nested entry: its caller records it
+        return entry
+    if alternative is not None:
+        second = export_geometry(alternative, models_dir, PHOTO_SETS, file="geometry_photos.onnx")
+        entry["alternative"] = second | {"used": "at its own scale, beside the calibrated head"}
     write_manifest_key(models_dir, "geometry", entry)
     return entry
+
+
+# What the photo-only head was trained on (`train keypoints` sets of ../shared/data/single).
+PHOTO_SETS = {
+    "train": "bsds500, imagenet_sample, sun_hays80, urban100 (single photos' SIFT)",
+    "validation": "kodak24 (held out)",
+}

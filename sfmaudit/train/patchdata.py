@@ -85,11 +85,11 @@ def scene_views(
 
 
 def _needed(attack) -> bool:
-    """The attacks whose images the arrays hold: the cascades and `patches zD+G` (calibrated
-    where a calibration ships) and the flat references the scores need; not the nets and
-    merges over them."""
+    """The attacks whose images the arrays hold: the cascades, `patches zD+G` (the first
+    hypothesis: calibrated where a calibration ships) and the flat references the scores
+    need; not the nets and merges over them."""
     if isinstance(attack, InferredPatchAttack):
-        return attack.calibrated
+        return not attack.hypothesis
     return attack.kind != "attack" or attack.family in ("cascade", "interpolation")
 
 
