@@ -225,8 +225,9 @@ class InferredPatchAttack(PatchAttack):
         return [self.head.entry.describe(), self.decoder.entry.describe()]
 
     def model_files(self) -> list[Path]:
-        """Their ONNX files."""
-        return [self.head.entry.path, self.decoder.entry.path]
+        """Their ONNX files (and the second head's, which opening the head opens too)."""
+        second = [] if self.head.alternative is None else [self.head.entry.alternative.path]
+        return [self.head.entry.path, *second, self.decoder.entry.path]
 
     def pasted(self, ctx):
         """The visible points' patches pasted through their inferred shapes (once per view)."""

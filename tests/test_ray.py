@@ -33,7 +33,8 @@ def models(tmp_path_factory):
     decoder, the geometry head, the patch RefineNet and reid."""
     folder = tmp_path_factory.mktemp("models")
     names = ("manifest.json", "coarse_zDC.onnx", "refine_zDC.onnx", "reid_effnetlite0.onnx")
-    extra = ("visib_depth.onnx", "decoder.onnx", "geometry.onnx", "patch_refine.onnx")
+    extra = ("visib_depth.onnx", "decoder.onnx", "geometry.onnx", "geometry_photos.onnx")
+    extra += ("patch_refine.onnx",)
     for name in (*names, *extra):
         shutil.copy(REPO / "models" / name, folder / name)
     return folder
