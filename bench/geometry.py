@@ -2,8 +2,9 @@
 
 For each of `--cameras` cameras spread over MAP: its own observed keypoints (positions and
 descriptors from the database) are decoded and pasted over the cascade z+D image through the
-true shapes (what `--strip unmatched` ships: the bound), the inferred ones, or one of each; it
-prints SSIM at `--size` and the head's median angle and scale errors on those keypoints
+true shapes (what `--strip unmatched` ships: the bound), the inferred ones (each hypothesis the
+scan tries, weighted by the head's confidence as the scan pastes them), or one of each; it
+prints SSIM at `--size` and each hypothesis' median angle and scale errors on those keypoints
 (bench/results/geometry.md).
 
     python bench/geometry.py examples/room [--images DIR] [--models models] [--size 256]
@@ -21,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from sfmaudit.attack import ViewContext, make_attack  # noqa: E402
-from sfmaudit.geometry import open_geometry  # noqa: E402
+from sfmaudit.geometry import hypotheses, open_geometry  # noqa: E402
 from sfmaudit.keypoints import CameraKeypoints  # noqa: E402
 from sfmaudit.models import SessionCache, load_manifest  # noqa: E402
 from sfmaudit.patches import blend, paste  # noqa: E402
@@ -43,9 +44,11 @@ def angle_scale(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arctan2(f[:, 1, 0], f[:, 0, 0]), np.sqrt(np.abs(np.linalg.det(f)))
 
 
-def _ssim(kp, shapes: np.ndarray, crop, decoded, base: np.ndarray, target: Target) -> float:
+def _ssim(
+    kp, shapes: np.ndarray, crop, decoded, base: np.ndarray, target: Target, weights=None
+) -> float:
     """SSIM of `base` under the keypoints' decoded patches pasted through `shapes`."""
-    keys = CameraKeypoints(kp.xy, shapes, kp.descriptors)
+    keys = CameraKeypoints(kp.xy, shapes, kp.descriptors, weights=weights)
     pasted = paste((crop.out_h, crop.out_w), crop, keys, decoded)
     return score(blend(base, pasted), target).ssim
 
@@ -70,11 +73,13 @@ def main() -> None:
         cascade = make_attack(
             sfm, manifest, SessionCache(2), size=args.size, models_dir=args.models, attrs=("z", "D")
         )
-        print(
-            "| camera | keypoints | cascade z+D | inferred | true angle, inferred scale | "
-            "inferred angle, true scale | true shapes | angle error | scale error (octaves) |"
-        )
-        print("|---|---|---|---|---|---|---|---|---|")
+        guesses = hypotheses(head)
+        names = [f"inferred ({name or 'first'})" for _, _, name in guesses]
+        errs = [f"{n.split(' ', 1)[1]}: angle, scale error" for n in names]
+        cols = ["camera", "keypoints", "cascade z+D", *names, "true angle, inferred scale"]
+        cols += ["inferred angle, true scale", "true shapes", *errs]
+        print("| " + " | ".join(cols) + " |")
+        print("|" + "---|" * len(cols))
         for view in views:
             photo, _, _ = load_view_photo(view, args.size)
             target = Target.of(photo)
@@ -87,12 +92,18 @@ def main() -> None:
             paste_ssim = (crop, decoder(kp.descriptors), base, target)
             true_a, true_s = angle_scale(kp.frames)
             side = max(view.camera.width, view.camera.height)
-            pred_a, pred_s = angle_scale(head.frames(kp.xy, kp.descriptors, side))
-            error = np.degrees(np.abs((pred_a - true_a + np.pi) % (2 * np.pi) - np.pi))
-            octaves = np.median(np.abs(np.log2(pred_s / true_s)))
+            inferred, errors = [], []
+            for h, calibrated, _ in guesses:
+                shapes, sure = h.guess(kp.xy, kp.descriptors, side, calibrated)
+                inferred.append(_ssim(kp, shapes, *paste_ssim, weights=sure))
+                pred_a, pred_s = angle_scale(shapes)
+                error = np.degrees(np.abs((pred_a - true_a + np.pi) % (2 * np.pi) - np.pi))
+                octaves = np.median(np.abs(np.log2(pred_s / true_s)))
+                errors.append(f"{np.median(error):.1f}°, {octaves:.2f}")
+            pred_a, pred_s = angle_scale(guesses[0][0].frames(kp.xy, kp.descriptors, side))
             cells = [
                 score(base, target).ssim,
-                _ssim(kp, frames(pred_a, pred_s), *paste_ssim),
+                *inferred,
                 _ssim(kp, frames(true_a, pred_s), *paste_ssim),
                 _ssim(kp, frames(pred_a, true_s), *paste_ssim),
                 _ssim(kp, kp.frames, *paste_ssim),
@@ -100,7 +111,9 @@ def main() -> None:
             print(
                 f"| {view.name} | {len(kp)} | "
                 + " | ".join(f"{c:.3f}" for c in cells)
-                + f" | {np.median(error):.1f}° | {octaves:.2f} |"
+                + " | "
+                + " | ".join(errors)
+                + " |"
             )
 
 
