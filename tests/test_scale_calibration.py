@@ -45,20 +45,27 @@ def test_the_fit_recovers_the_coefficients_despite_outliers():
     assert errors(rows, coef)["median_abs_octaves"] < errors(rows, None)["median_abs_octaves"]
 
 
-@pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
-def test_a_malformed_scale_calibration_is_one_line_and_exit_2(tmp_path):
+def _refused(tmp_path: Path, change) -> str:
+    """What a compare with a copy of the shipped models, its geometry entry changed by
+    `change`, printed; it must exit 2 in one message without a traceback or a report."""
     models = tmp_path / "models"
     shutil.copytree(REPO / "models", models)
     manifest = json.loads((models / "manifest.json").read_text())
-    manifest["geometry"]["scale_calibration"] = {"intercept": "small", "log_spacing": 0.3}
+    change(manifest["geometry"])
     (models / "manifest.json").write_text(json.dumps(manifest))
     result = run_cli(
         "compare", str(EXAMPLE), "--strip", "keypoints", "--models", str(models),
         "--max-cameras", "1", "--size", "128", "--no-reid", "-o", str(tmp_path / "r"),
     )  # fmt: skip
     output = result.out + result.err
-    assert result.code == 2 and "scale_calibration" in output and "Traceback" not in output
-    assert not (tmp_path / "r").exists()
+    assert result.code == 2 and "Traceback" not in output and not (tmp_path / "r").exists()
+    return output
+
+
+@pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
+def test_a_malformed_scale_calibration_is_one_line_and_exit_2(tmp_path):
+    bad = {"intercept": "small", "log_spacing": 0.3}
+    assert "scale_calibration" in _refused(tmp_path, lambda g: g.update(scale_calibration=bad))
 
 
 @pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
@@ -93,19 +100,11 @@ def test_the_second_hypothesis_is_the_photo_head_else_the_head_scale_where_calib
     assert names(plain) == both("")
 
 
-@pytest.mark.skipif(load_geometry_entry(REPO / "models") is None, reason="no geometry head")
+@pytest.mark.skipif(
+    load_geometry_entry(REPO / "models") is None
+    or load_geometry_entry(REPO / "models").alternative is None,
+    reason="no second geometry head",
+)
 def test_a_tampered_second_head_is_one_line_and_exit_2(tmp_path):
-    models = tmp_path / "models"
-    shutil.copytree(REPO / "models", models)
-    manifest = json.loads((models / "manifest.json").read_text())
-    if "alternative" not in manifest["geometry"]:
-        pytest.skip("no second head ships")
-    manifest["geometry"]["alternative"]["sha256"] = "0" * 64
-    (models / "manifest.json").write_text(json.dumps(manifest))
-    result = run_cli(
-        "compare", str(EXAMPLE), "--strip", "keypoints", "--models", str(models),
-        "--max-cameras", "1", "--size", "128", "--no-reid", "-o", str(tmp_path / "r"),
-    )  # fmt: skip
-    output = result.out + result.err
-    assert result.code == 2 and "geometry" in output and "Traceback" not in output
-    assert not (tmp_path / "r").exists()
+    output = _refused(tmp_path, lambda g: g["alternative"].update(sha256="0" * 64))
+    assert "geometry_photos.onnx" in output
