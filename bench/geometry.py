@@ -23,7 +23,7 @@ sys.path.insert(0, str(REPO))
 
 from sfmaudit.attack import ViewContext, make_attack  # noqa: E402
 from sfmaudit.geometry import hypotheses, open_geometry  # noqa: E402
-from sfmaudit.keypoints import CameraKeypoints  # noqa: E402
+from sfmaudit.keypoints import CameraKeypoints, frame_angles, frame_scales  # noqa: E402
 from sfmaudit.models import SessionCache, load_manifest  # noqa: E402
 from sfmaudit.patches import blend, paste  # noqa: E402
 from sfmaudit.scan import load_view_photo  # noqa: E402
@@ -41,7 +41,7 @@ def frames(angle: np.ndarray, scale: np.ndarray) -> np.ndarray:
 
 def angle_scale(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Angle and isotropic scale of shapes."""
-    return np.arctan2(f[:, 1, 0], f[:, 0, 0]), np.sqrt(np.abs(np.linalg.det(f)))
+    return frame_angles(f), frame_scales(f)
 
 
 def _ssim(

@@ -39,6 +39,7 @@ from sfmaudit.api import Request, audit  # noqa: E402
 from sfmaudit.gate import Gate  # noqa: E402
 from sfmaudit.plan import ScanOptions  # noqa: E402
 from sfmaudit.strip import StripSpec  # noqa: E402
+from sfmaudit.train.build import kept_project  # noqa: E402
 
 VARIANTS = {  # label -> (strip items, keep)
     "release z+D+C+K": ((), 1.0),
@@ -194,8 +195,7 @@ def main() -> None:
     args = ap.parse_args()
     start, per_scene = time.perf_counter(), {}
     for scene in args.scenes.split(","):
-        meta = json.loads((args.cache / scene / "scene.json").read_text())
-        summary = scene_summary(args.cache / scene / "project", Path(meta["images_dir"]), args)
+        summary = scene_summary(*kept_project(args.cache, scene), args)
         per_scene[scene] = camera_rows(summary)
         print(scene, "done", flush=True)
     text, doc = report(per_scene, args, time.perf_counter() - start)

@@ -132,8 +132,9 @@ def gallery_body(rows: list[dict], attack: Attack, models_dir: Path, args, relea
     setting = (
         " Paper setting (the map as `--strip keypoints` writes it): z+D+G, the camera's "
         "observed points with their own descriptors, their orientation and scale inferred by "
-        "`geometry.onnx` from the neighbourhood (the scale calibrated for maps or the head's "
-        "own, whichever the patch RefineNet scores higher at that camera, as the scan's leak "
+        "`geometry.onnx` from the neighbourhood (each of the scan's hypotheses, the map-trained "
+        "head through its calibration or the photo-only `geometry_photos.onnx` at its own "
+        "scale, whichever the patch RefineNet scores higher at that camera, as the scan's leak "
         "takes the best), decoded and pasted over the z+D image (`sfmaudit/geometry.py`). "
         "Release setting: each camera's own keypoints (affine shape "
         "and descriptor, as the map's `database.db` ships them) decoded by `decoder.onnx` and "

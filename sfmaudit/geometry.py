@@ -133,7 +133,8 @@ class GeometryHead:
         self.session = verified_session(entry.path, entry.sha256, threads, "geometry model")
         # A head fine-tuned on maps also reads how sparse its neighbourhood is in the image.
         self.reads_spacing = "spacing" in {i.name for i in self.session.get_inputs()}
-        self.alternative = None if entry.alternative is None else GeometryHead(entry.alternative)
+        second = entry.alternative
+        self.alternative = None if second is None else GeometryHead(second, threads)
 
     def frames(
         self, xy: np.ndarray, descriptors: np.ndarray, side: float, calibrate: bool = True

@@ -43,6 +43,11 @@ def frame_scales(frames: np.ndarray) -> np.ndarray:
     return np.sqrt(np.abs(np.linalg.det(frames)))
 
 
+def frame_angles(frames: np.ndarray) -> np.ndarray:
+    """COLMAP orientation (radians) of each frame: the turn of its x axis."""
+    return np.arctan2(frames[:, 1, 0], frames[:, 0, 0])
+
+
 def to_window(xy: np.ndarray, frames: np.ndarray, crop) -> tuple[np.ndarray, np.ndarray]:
     """Keypoint positions (continuous, corner origin) and frames in a feature map's window."""
     sx, sy = crop.resized_w / crop.width, crop.resized_h / crop.height

@@ -315,6 +315,14 @@ def _keep_project(model: Path, database: Path, dest: Path) -> None:
     shutil.move(str(database), dest / "database.db")
 
 
+def kept_project(cache_dir: Path, scene: str) -> tuple[Path, Path]:
+    """(COLMAP project, photo folder) of a scene built with `--keep-project`."""
+    project, meta = cache_dir / scene / "project", cache_dir / scene / "scene.json"
+    if not (project / "database.db").is_file() or not meta.is_file():
+        raise InputError(project, "no project: run `train build --keep-project`")
+    return project, Path(json.loads(meta.read_text())["images_dir"])
+
+
 def _result(name: str, meta: dict, skipped: bool) -> BuildResult:
     """The printed summary of a scene from its cache metadata."""
     return BuildResult(

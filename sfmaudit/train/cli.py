@@ -391,16 +391,14 @@ def patchdata(
     cache_dir: Path, out_dir: Path, scenes: str | None, size: int, seed: int, keep: float
 ) -> None:
     """The patch RefineNet's inputs at every camera of the scenes built with --keep-project."""
+    from .build import kept_project
     from .patchdata import write_scene
 
     names = _names(scenes) or tuple(
         sorted(p.parent.name for p in cache_dir.glob("*/project/database.db"))
     )
     for name in names:
-        project, meta = cache_dir / name / "project", cache_dir / name / "scene.json"
-        if not (project / "database.db").is_file() or not meta.is_file():
-            raise InputError(project, "no project: run `train build --keep-project`")
-        images = Path(json.loads(meta.read_text())["images_dir"])
+        project, images = kept_project(cache_dir, name)
         folder = name if keep == 1 else f"{name}-keep{keep:g}"
         count = write_scene(project, images, out_dir / folder, size, seed, keep)
         click.echo(f"{folder}: {count} cameras")
@@ -465,11 +463,11 @@ def map_keypoints_cmd(cache_dir: Path, scenes: str, out: Path | None) -> None:
     """Write each scene's observed keypoints with their true shapes, for `train orient --maps`."""
     import numpy as np
 
+    from .build import kept_project
     from .map_keypoints import write_map_keypoints
 
     for scene in _names(scenes):
-        if not (cache_dir / scene / "project").is_dir():
-            raise InputError(cache_dir / scene, "no project (train build --keep-project)")
+        kept_project(cache_dir, scene)  # every scene's project is there before any is written
     for path in write_map_keypoints(
         cache_dir, list(_names(scenes)), out or cache_dir / "_mapkeypoints"
     ):

@@ -9,28 +9,25 @@ also trains on them: each registered image of a scene built with `--keep-project
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from ..files import atomic_path
-from ..keypoints import CameraKeypoints, frame_scales
+from ..keypoints import CameraKeypoints, frame_angles, frame_scales
 from ..sfmmap import load_map
 from ..source import open_source
+from .build import kept_project
 
 FORMAT = 1
 
 
-def observed_views(
-    project: Path, images: Path, cameras: int | None = None
-) -> Iterator[tuple[str, float, CameraKeypoints]]:
+def observed_views(project: Path, images: Path) -> Iterator[tuple[str, float, CameraKeypoints]]:
     """(image name, long side, observed keypoints with true shapes) of each registered image
-    whose database holds its keypoints' shapes, in image_id order; at most `cameras`."""
+    whose database holds its keypoints' shapes, in image_id order."""
     with open_source(str(project), None, images, progress=False) as source:
         sfm = load_map(source, 0)
-    done = 0
     for image_id in sorted(sfm.images):
         found = sfm.keypoints.read(sfm, image_id) if sfm.keypoints else None
         observed = None if found is None else found.observed(sfm, image_id)
@@ -38,26 +35,19 @@ def observed_views(
             continue
         camera = sfm.cameras[sfm.images[image_id].camera_id]
         yield sfm.images[image_id].name, float(max(camera.width, camera.height)), observed
-        done += 1
-        if cameras is not None and done == cameras:
-            return
-
-
-def frame_angles(frames: np.ndarray) -> np.ndarray:
-    """COLMAP orientation (radians) of affine keypoint shapes: the turn of their x axis."""
-    return np.arctan2(frames[:, 1, 0], frames[:, 0, 0])
 
 
 def map_keypoint_set(project: Path, images: Path, out: Path, min_count: int = 24) -> Path:
-    """Write `out` (.npz, `train keypoints`' layout: names, sizes, counts, keypoints as x, y,
-    scale, angle, descriptors) from a project's registered images."""
-    names, sizes, counts, kps, descs = [], [], [], [], []
+    """Write `out` (.npz, `train keypoints`' layout: names, counts, keypoints as x, y, scale,
+    angle, descriptors; and each image's long side, `sides`) from a project's registered
+    images."""
+    names, sides, counts, kps, descs = [], [], [], [], []
     for name, side, kp in observed_views(project, images):
         if len(kp) < min_count:
             continue
         shape = np.column_stack([frame_scales(kp.frames), frame_angles(kp.frames)])
         names.append(name)
-        sizes.append(side)
+        sides.append(side)
         counts.append(len(kp))
         kps.append(np.column_stack([kp.xy, shape]).astype(np.float32))
         descs.append(kp.descriptors)
@@ -69,7 +59,7 @@ def map_keypoint_set(project: Path, images: Path, out: Path, min_count: int = 24
             tmp,
             format=FORMAT,
             names=np.array(names),
-            sides=np.array(sizes, np.float32),
+            sides=np.array(sides, np.float32),
             counts=np.array(counts, np.int64),
             keypoints=np.concatenate(kps),
             descriptors=np.concatenate(descs),
@@ -84,7 +74,6 @@ def write_map_keypoints(cache: Path, scenes: list[str], out_dir: Path) -> list[P
     for scene in scenes:
         path = out_dir / f"{scene}.npz"
         if not path.is_file():
-            meta = json.loads((cache / scene / "scene.json").read_text())
-            map_keypoint_set(cache / scene / "project", Path(meta["images_dir"]), path)
+            map_keypoint_set(*kept_project(cache, scene), path)
         paths.append(path)
     return paths

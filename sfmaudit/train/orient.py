@@ -407,7 +407,7 @@ def load_orient(path: Path) -> tuple[OrientNet, dict]:
     """The net of a checkpoint (best.pt, last.pt or a compact one) and its training record."""
     state = torch.load(path, weights_only=False, map_location="cpu")
     cfg = state.get("config") or asdict(OrientConfig())
-    spacing = any(k.startswith("spacing.") for k in state["model"])  # best.pt has no config
+    spacing = any(k.startswith("spacing.") for k in state["model"])  # older best.pt: no config
     net = OrientNet(cfg["embed"], cfg["hidden"], spacing=spacing)
     load_weights(net, state["model"])
     return net.eval(), {"step": state["step"], "config": cfg, "best": state.get("best")}

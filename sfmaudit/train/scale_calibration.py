@@ -19,6 +19,7 @@ import numpy as np
 
 from ..geometry import CALIBRATION_TERMS, GeometryHead, neighbourhoods, open_geometry
 from ..keypoints import frame_scales
+from .build import kept_project
 from .map_keypoints import observed_views
 
 
@@ -68,8 +69,7 @@ def calibrate(
     head = found[0]
 
     def rows_of(name: str) -> np.ndarray:
-        meta = json.loads((cache / name / "scene.json").read_text())
-        return scene_rows(cache / name / "project", Path(meta["images_dir"]), head, cameras)
+        return scene_rows(*kept_project(cache, name), head, cameras)
 
     fitted = np.concatenate([rows_of(n) for n in train])
     coef = fit_lad(fitted)
