@@ -25,6 +25,8 @@ own scale: `patches zD+G, photo head`.
 
 from __future__ import annotations
 
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +35,13 @@ import numpy as np
 from .errors import InputError
 from .keypoints import CameraKeypoints
 from .models import default_models_dir, file_and_sha, manifest_object, verified_session
+from .multiview import (
+    ViewGuess,
+    log_softmax,
+    pooled_orientation,
+    sharing_views,
+    view_guess,
+)
 from .patches import PatchAttack, PatchDecoder, cascade_names, load_decoder_entry
 from .render import project
 from .visibility import visib_sparse
@@ -149,24 +158,47 @@ class GeometryHead:
     ) -> tuple[np.ndarray, np.ndarray]:
         """`frames` and how sure the head is of each orientation (the probability of the
         three bins its angle is read from)."""
+        log_probs, log2_scale = self.raw(xy, descriptors, side, calibrate)
+        return shapes(log_probs, log2_scale)
+
+    def raw(
+        self,
+        xy: np.ndarray,
+        descriptors: np.ndarray,
+        side: float,
+        calibrate: bool = True,
+        rows: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(N, bins) log-probabilities of the orientation bins and (N,) log2 scales (pixels)
+        of the keypoints at `rows` (default: all), each read in the neighbourhood of all."""
         k = self.entry.neighbours
         idx, offsets, radius = neighbourhoods(xy, k)
+        rows = np.arange(len(xy)) if rows is None else np.asarray(rows, np.int64)
         d = descriptors.astype(np.float32)
         spacing = np.log2(radius / side).astype(np.float32)
         logits, log_scale = [], []
-        for i in range(0, len(xy), BATCH):
-            rows = slice(i, i + BATCH)
-            feeds = {"centre": d[rows], "neighbours": d[idx[rows]], "offsets": offsets[rows]}
+        for i in range(0, len(rows), BATCH):
+            r = rows[i : i + BATCH]
+            feeds = {"centre": d[r], "neighbours": d[idx[r]], "offsets": offsets[r]}
             if self.reads_spacing:
-                feeds["spacing"] = spacing[rows]
+                feeds["spacing"] = spacing[r]
             out = self.session.run(None, feeds)
             logits.append(out[0])
             log_scale.append(out[1])
-        angle, sure = decode_angles(np.concatenate(logits), confidence=True)
+        if not logits:
+            return np.zeros((0, self.entry.bins), np.float32), np.zeros(0)
         relative = np.exp(np.concatenate(log_scale))
-        scale = calibrated(relative, radius, side if calibrate else None, self.entry)
-        c, s = np.cos(angle) * scale, np.sin(angle) * scale
-        return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1), sure
+        scale = calibrated(relative, radius[rows], side if calibrate else None, self.entry)
+        return log_softmax(np.concatenate(logits)), np.log2(scale)
+
+
+def shapes(scores: np.ndarray, log2_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2, 2) keypoint shapes from orientation-bin scores and log2 scales, and each
+    angle's confidence (`decode_angles`)."""
+    angle, sure = decode_angles(scores, confidence=True)
+    scale = np.exp2(log2_scale)
+    c, s = np.cos(angle) * scale, np.sin(angle) * scale
+    return np.stack([np.stack([c, -s], 1), np.stack([s, c], 1)], 1), sure
 
 
 def calibrated(
@@ -241,7 +273,8 @@ class InferredPatchAttack(PatchAttack):
 
 def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
     """The points the view shows as keypoints: their positions, the map's descriptors, shapes
-    inferred from the neighbourhood. At a registered camera, its own observations (exact
+    inferred from the neighbourhood, each orientation checked against the point's other
+    views (`multiview.pooled_orientation`). At a registered camera, its own observations (exact
     positions, every observed point); elsewhere, the points the z-buffer and the sparse
     visibility test keep at the report's size, projected. None where the camera's own
     keypoints (true shapes) ship."""
@@ -251,21 +284,56 @@ def _inferred(ctx, attack: InferredPatchAttack) -> CameraKeypoints | None:
         # guessing them adds nothing (on the room, never the best of 24 cameras by any
         # metric) and would cost the scan a third of its time (bench/results/scale.md).
         return None
-    found = None if ctx.view.image_id is None else _observed(sfm, ctx.view.image_id, ctx)
+    found = None if ctx.view.image_id is None else observed_points(sfm, ctx.view.image_id, ctx)
     if found is None:
         found = _projected(ctx)
     points, xy, descriptors = found
     if len(points) <= attack.head.entry.neighbours:
         return None
     side = max(ctx.view.camera.width, ctx.view.camera.height)
-    frames, sure = attack.head.guess(xy, descriptors, side, attack.calibrated)
+    log_probs, log2_scale = attack.head.raw(xy, descriptors, side, attack.calibrated)
+    # Each point's other views check the view's guess at its orientation (multiview.py).
+    own = view_guess(sfm, points, log_probs, ctx.view.camera, ctx.view.cam_from_world)
+    others = [
+        other_view(sfm, attack.head, image_id)
+        for image_id in sharing_views(sfm, points, ctx.view.image_id)
+    ]
+    others = [o for o in others if o is not None]
+    frames, sure = shapes(pooled_orientation(own, others), log2_scale)
     # A patch turned the wrong way is worse than none (bench/decoder.py: random orientation
     # .427 against .491 for the colours alone), so each weighs what the head is sure of its
     # angle: on compare's held-out cameras the blend z+D rose .343 -> .352 (squared: .353).
     return CameraKeypoints(xy, frames, descriptors, weights=sure)
 
 
-def _observed(sfm, image_id: int, ctx=None) -> tuple[np.ndarray, ...] | None:
+_OTHERS: OrderedDict = OrderedDict()  # (map, head, image) -> (map ref, ViewGuess or None)
+OTHERS_CACHED = 48  # views' guesses kept: a compare's neighbouring cameras share most of them
+
+
+def other_view(sfm, head: GeometryHead, image_id: int) -> ViewGuess | None:
+    """The head's orientation guess at every observation of another registered image (made
+    once per process for the map and head, while among the last OTHERS_CACHED used)."""
+    key = (id(sfm), head.entry.sha256, image_id)
+    hit = _OTHERS.get(key)
+    if hit is not None and hit[0]() is sfm:
+        _OTHERS.move_to_end(key)
+        return hit[1]
+    found = observed_points(sfm, image_id)
+    guess = None
+    if found is not None and len(found[0]) > head.entry.neighbours:
+        points, xy, descriptors = found
+        image = sfm.images[image_id]
+        camera = sfm.cameras[image.camera_id]
+        side = max(camera.width, camera.height)
+        log_probs, _ = head.raw(xy, descriptors, side)
+        guess = view_guess(sfm, points, log_probs, camera, image.cam_from_world)
+    _OTHERS[key] = (weakref.ref(sfm), guess)
+    while len(_OTHERS) > OTHERS_CACHED:
+        _OTHERS.popitem(last=False)
+    return guess
+
+
+def observed_points(sfm, image_id: int, ctx=None) -> tuple[np.ndarray, ...] | None:
     """(point indices, observed positions, descriptors) of a registered image's observations
     (`SfmMap.observations`: each observation's own descriptor where the release ships it; read
     once per view through `ctx`), or None."""

@@ -278,16 +278,16 @@ def test_own_descriptors_survive_strip_keypoints_in_memory_and_in_the_written_re
 
 
 def test_paper_setting_guesses_shapes_for_each_observations_own_descriptor():
-    from sfmaudit.geometry import _observed
+    from sfmaudit.geometry import observed_points
 
     sfm = strip(load(EXAMPLE), StripSpec.parse(["keypoints"]))
     image_id = next(iter(sfm.images))
-    points, _, descriptors = _observed(sfm, image_id)
+    points, _, descriptors = observed_points(sfm, image_id)
     _, want = _own_rows(load(EXAMPLE), image_id)
     assert np.array_equal(descriptors, want)
     # A point seen by several cameras holds one descriptor; the camera's own differ from it.
     assert (descriptors != sfm.descriptors[points]).any(1).mean() > 0.3
-    _, _, per_point = _observed(replace(sfm, own_descriptors=None), image_id)
+    _, _, per_point = observed_points(replace(sfm, own_descriptors=None), image_id)
     assert np.array_equal(per_point, sfm.descriptors[points])
 
 
@@ -446,12 +446,12 @@ def test_the_heads_confidence_is_the_mass_of_the_bins_its_angle_is_read_from():
 
 @pytest.mark.skipif(not (REPO / "models" / "geometry.onnx").is_file(), reason="no geometry head")
 def test_the_head_is_surer_of_some_observations_than_of_others():
-    from sfmaudit.geometry import _observed, open_geometry
+    from sfmaudit.geometry import observed_points, open_geometry
 
     head, _ = open_geometry(REPO / "models", 1)
     sfm = strip(load(EXAMPLE), StripSpec.parse(["keypoints"]))
     image_id = next(iter(sfm.images))
-    _, xy, descriptors = _observed(sfm, image_id)
+    _, xy, descriptors = observed_points(sfm, image_id)
     camera = sfm.cameras[sfm.images[image_id].camera_id]
     side = max(camera.width, camera.height)
     frames, sure = head.guess(xy, descriptors, side)
