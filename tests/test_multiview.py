@@ -57,23 +57,31 @@ def test_the_jacobian_is_the_pinholes():
     np.testing.assert_allclose(jac, want, rtol=1e-3, atol=1e-6)
 
 
+def _scene(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points in front of the origin camera and a random unit 3D direction at each."""
+    rng = np.random.default_rng(seed)
+    xyz = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(4, 6, n)])
+    direction = rng.normal(size=(n, 3))
+    return xyz, direction / np.linalg.norm(direction, axis=1, keepdims=True)
+
+
+def _angles(xyz: np.ndarray, direction: np.ndarray, camera, pose) -> np.ndarray:
+    """The angle each point's direction projects to in the view."""
+    jac = jacobians(xyz, camera, pose)
+    return np.array([_angle_in(jac[i : i + 1], direction[i])[0] for i in range(len(xyz))])
+
+
 def test_a_point_behind_the_camera_has_no_jacobian():
     jac = jacobians(np.array([[0.0, 0.0, -3.0]]), _camera(), _pose(0, 0, np.zeros(3)))
     assert not np.isfinite(jac).any()
 
 
 def test_another_view_sure_of_an_orientation_turns_a_view_that_is_not():
-    rng = np.random.default_rng(0)
     n = 40
-    xyz = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(4, 6, n)])
-    direction = rng.normal(size=(n, 3))
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    xyz, direction = _scene(n, 0)
     camera = _camera()
     mine, theirs = _pose(0.0, 0.0, np.zeros(3)), _pose(0.4, 0.7, np.array([-2.0, 0.3, 0.5]))
-    jac_mine = jacobians(xyz, camera, mine)
-    jac_theirs = jacobians(xyz, camera, theirs)
-    truth = np.array([_angle_in(jac_mine[i : i + 1], direction[i])[0] for i in range(n)])
-    seen = np.array([_angle_in(jac_theirs[i : i + 1], direction[i])[0] for i in range(n)])
+    truth, seen = (_angles(xyz, direction, camera, p) for p in (mine, theirs))
     points = np.arange(n)
     flat = log_softmax(np.zeros((n, BINS)))
     own = _guess(points, flat, xyz, camera, mine)
@@ -88,11 +96,8 @@ def test_another_view_sure_of_an_orientation_turns_a_view_that_is_not():
 
 
 def test_two_other_views_fix_the_orientation_to_a_bin():
-    rng = np.random.default_rng(1)
     n = 60
-    xyz = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(4, 6, n)])
-    direction = rng.normal(size=(n, 3))
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    xyz, direction = _scene(n, 1)
     camera = _camera()
     poses = [
         _pose(0.0, 0.0, np.zeros(3)),
@@ -101,8 +106,7 @@ def test_two_other_views_fix_the_orientation_to_a_bin():
     ]
     guesses = []
     for k, pose in enumerate(poses):
-        jac = jacobians(xyz, camera, pose)
-        angle = np.array([_angle_in(jac[i : i + 1], direction[i])[0] for i in range(n)])
+        angle = _angles(xyz, direction, camera, pose)
         if k == 0:
             truth, lp = angle, log_softmax(np.zeros((n, BINS)))
         else:
