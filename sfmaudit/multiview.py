@@ -41,8 +41,10 @@ def jacobians(xyz: np.ndarray, camera, cam_from_world: np.ndarray) -> np.ndarray
     R, t = cam_from_world[:, :3], cam_from_world[:, 3]
     cam = xyz @ R.T + t
     h = 1e-4 * np.maximum(np.linalg.norm(cam, axis=1), 1e-12)[:, None]
-    base = camera.img_from_cam(cam)
-    cols = [(camera.img_from_cam(cam + h * e) - base) / h for e in np.eye(3)]
+    behind = camera.is_spherical()  # an equirectangular camera sees behind itself
+    image = lambda c: camera.img_from_cam(c, check_cheirality=not behind)  # noqa: E731
+    base = image(cam)
+    cols = [(image(cam + h * e) - base) / h for e in np.eye(3)]
     return np.stack(cols, 2) @ R  # camera-frame derivatives turned to world
 
 

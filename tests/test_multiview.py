@@ -76,6 +76,14 @@ def test_a_point_behind_the_camera_has_no_jacobian():
     assert not np.isfinite(jac).any()
 
 
+def test_an_equirectangular_camera_has_a_jacobian_behind_itself():
+    camera = pycolmap.Camera.create_from_model_id(
+        1, pycolmap.CameraModelId.EQUIRECTANGULAR, 0.0, 2000, 1000
+    )
+    jac = jacobians(np.array([[0.0, 0.0, -3.0], [1.0, 0.2, 3.0]]), camera, np.eye(3, 4))
+    assert np.isfinite(jac).all() and (np.abs(jac).sum((1, 2)) > 0).all()
+
+
 def test_another_view_sure_of_an_orientation_turns_a_view_that_is_not():
     n = 40
     xyz, direction = _scene(n, 0)
