@@ -23,7 +23,12 @@ sys.path.insert(0, str(REPO))
 
 from sfmaudit.attack import ViewContext, make_attack  # noqa: E402
 from sfmaudit.geometry import hypotheses, open_geometry  # noqa: E402
-from sfmaudit.keypoints import CameraKeypoints, frame_angles, frame_scales  # noqa: E402
+from sfmaudit.keypoints import (  # noqa: E402
+    CameraKeypoints,
+    angular_error_deg,
+    frame_angles,
+    frame_scales,
+)
 from sfmaudit.models import SessionCache, load_manifest  # noqa: E402
 from sfmaudit.patches import blend, paste  # noqa: E402
 from sfmaudit.scan import load_view_photo  # noqa: E402
@@ -97,7 +102,7 @@ def main() -> None:
                 shapes, sure = h.guess(kp.xy, kp.descriptors, side, calibrated)
                 inferred.append(_ssim(kp, shapes, *paste_ssim, weights=sure))
                 pred_a, pred_s = angle_scale(shapes)
-                error = np.degrees(np.abs((pred_a - true_a + np.pi) % (2 * np.pi) - np.pi))
+                error = angular_error_deg(pred_a, true_a)
                 octaves = np.median(np.abs(np.log2(pred_s / true_s)))
                 errors.append(f"{np.median(error):.1f}°, {octaves:.2f}")
             pred_a, pred_s = angle_scale(guesses[0][0].frames(kp.xy, kp.descriptors, side))

@@ -29,7 +29,7 @@ from sfmaudit.geometry import (
     other_view,
     shapes,
 )
-from sfmaudit.keypoints import frame_angles, paste_pyramid
+from sfmaudit.keypoints import angular_error_deg, frame_angles, paste_pyramid
 from sfmaudit.leak import GREY
 from sfmaudit.multiview import pooled_orientation, sharing_views, view_guess
 from sfmaudit.patches import PRIOR, PatchDecoder, load_decoder_entry
@@ -68,7 +68,7 @@ def camera_rows(sfm, images: Path, image_id: int, head, decoder) -> dict | None:
         frames, sure = shapes(scores, log2_scale)
         acc, weight = paste_pyramid(shape, xy * f, frames * f, patches, weights=sure)
         grey = ((acc + PRIOR * GREY) / (weight + PRIOR)[..., None]).mean(-1)
-        err = np.degrees(np.abs((frame_angles(frames) - truth + np.pi) % (2 * np.pi) - np.pi))
+        err = angular_error_deg(frame_angles(frames), truth)
         out[name] = {
             "median_deg": float(np.median(err)),
             "within_22_5": float((err <= 22.5).mean()),

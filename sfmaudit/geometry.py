@@ -162,33 +162,25 @@ class GeometryHead:
         return shapes(log_probs, log2_scale)
 
     def raw(
-        self,
-        xy: np.ndarray,
-        descriptors: np.ndarray,
-        side: float,
-        calibrate: bool = True,
-        rows: np.ndarray | None = None,
+        self, xy: np.ndarray, descriptors: np.ndarray, side: float, calibrate: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(N, bins) log-probabilities of the orientation bins and (N,) log2 scales (pixels)
-        of the keypoints at `rows` (default: all), each read in the neighbourhood of all."""
+        """(N, bins) log-probabilities of the orientation bins and (N,) log2 scales (pixels):
+        the head's guess before decoding (`shapes`), the scale as `frames` has it."""
         k = self.entry.neighbours
         idx, offsets, radius = neighbourhoods(xy, k)
-        rows = np.arange(len(xy)) if rows is None else np.asarray(rows, np.int64)
         d = descriptors.astype(np.float32)
         spacing = np.log2(radius / side).astype(np.float32)
         logits, log_scale = [], []
-        for i in range(0, len(rows), BATCH):
-            r = rows[i : i + BATCH]
-            feeds = {"centre": d[r], "neighbours": d[idx[r]], "offsets": offsets[r]}
+        for i in range(0, len(xy), BATCH):
+            rows = slice(i, i + BATCH)
+            feeds = {"centre": d[rows], "neighbours": d[idx[rows]], "offsets": offsets[rows]}
             if self.reads_spacing:
-                feeds["spacing"] = spacing[r]
+                feeds["spacing"] = spacing[rows]
             out = self.session.run(None, feeds)
             logits.append(out[0])
             log_scale.append(out[1])
-        if not logits:
-            return np.zeros((0, self.entry.bins), np.float32), np.zeros(0)
         relative = np.exp(np.concatenate(log_scale))
-        scale = calibrated(relative, radius[rows], side if calibrate else None, self.entry)
+        scale = calibrated(relative, radius, side if calibrate else None, self.entry)
         return log_softmax(np.concatenate(logits)), np.log2(scale)
 
 

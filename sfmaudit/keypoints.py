@@ -48,6 +48,11 @@ def frame_angles(frames: np.ndarray) -> np.ndarray:
     return np.arctan2(frames[:, 1, 0], frames[:, 0, 0])
 
 
+def angular_error_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """Absolute angular difference in degrees, in [0, 180]."""
+    return np.degrees(np.abs((pred - true + np.pi) % (2 * np.pi) - np.pi))
+
+
 def to_window(xy: np.ndarray, frames: np.ndarray, crop) -> tuple[np.ndarray, np.ndarray]:
     """Keypoint positions (continuous, corner origin) and frames in a feature map's window."""
     sx, sy = crop.resized_w / crop.width, crop.resized_h / crop.height

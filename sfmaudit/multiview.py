@@ -20,9 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .sfmmap import dense_index, spans
+
 OTHERS = 3  # other views pooled at most: those sharing the most points with the view
 OTHERS_WEIGHT = 1.0  # each other view's log-probabilities, relative to the view's own
 TILTS = 12  # tilts of each candidate along the viewing ray, over (-90°, 90°)
+TILT_ANGLES = (np.arange(TILTS) + 0.5) / TILTS * np.pi - np.pi / 2
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,7 @@ def _angle_log_probs(log_probs: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return (1 - frac) * a + frac * b
 
 
-def candidate_directions(jacobian: np.ndarray, bins: int, tilts: int = TILTS) -> np.ndarray:
+def candidate_directions(jacobian: np.ndarray, bins: int) -> np.ndarray:
     """(N, bins, tilts, 3) world directions at each point that project to bin b's angle in
     the view, tilted along its viewing ray (the Jacobian's null direction)."""
     angles = np.arange(bins) * (2 * np.pi / bins)
@@ -81,10 +84,9 @@ def candidate_directions(jacobian: np.ndarray, bins: int, tilts: int = TILTS) ->
     flat /= np.linalg.norm(flat, axis=-1, keepdims=True)
     ray = np.cross(jacobian[:, 0], jacobian[:, 1])
     ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-    tilt = (np.arange(tilts) + 0.5) / tilts * np.pi - np.pi / 2
     return (
-        np.cos(tilt)[None, None, :, None] * flat[:, :, None]
-        + np.sin(tilt)[None, None, :, None] * ray[:, None, None]
+        np.cos(TILT_ANGLES)[None, None, :, None] * flat[:, :, None]
+        + np.sin(TILT_ANGLES)[None, None, :, None] * ray[:, None, None]
     )
 
 
@@ -94,12 +96,14 @@ def pooled_orientation(own: ViewGuess, others: list[ViewGuess]) -> np.ndarray:
     tilt, each tilt weighted by its share of the sphere)."""
     n, bins = own.log_probs.shape
     extra = np.zeros((n, bins, TILTS))
-    rows_of = {int(p): i for i, p in enumerate(own.points)}
-    tilt = (np.arange(TILTS) + 0.5) / TILTS * np.pi - np.pi / 2
-    prior = np.log(np.cos(tilt))
+    # Sorted rows of the view's points; where an image observes a point twice, its last row
+    # takes the other views' scores.
+    order = len(own.points) - 1 - np.argsort(own.points[::-1], kind="stable")
+    prior = np.log(np.cos(TILT_ANGLES))
     for other in others:
-        mine = np.array([rows_of.get(int(p), -1) for p in other.points], np.int64)
-        ok = (mine >= 0) & np.isfinite(other.jacobian).all((1, 2))
+        at, ok = dense_index(own.points[order], other.points)
+        mine = order[at]
+        ok &= np.isfinite(other.jacobian).all((1, 2))
         ok[ok] &= np.isfinite(own.jacobian[mine[ok]]).all((1, 2))
         if not ok.any():
             continue
@@ -119,10 +123,8 @@ def sharing_views(sfm, points: np.ndarray, image_id: int | None, most: int = OTH
     """The registered images (with a pose and keypoint positions) that observe the most of
     `points`, besides `image_id`; ties by image id."""
     offsets = np.asarray(sfm.track_offsets)
-    starts, ends = offsets[points], offsets[points + 1]
-    lengths = ends - starts
-    within = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    seen = np.asarray(sfm.track_image_ids)[np.repeat(starts, lengths) + within]
+    starts = offsets[points]
+    seen = np.asarray(sfm.track_image_ids)[spans(starts, offsets[points + 1] - starts)]
     ids, counts = np.unique(seen, return_counts=True)
     order = np.lexsort((ids, -counts))
     found = []

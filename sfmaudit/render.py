@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .sfmmap import SfmMap
+from .sfmmap import SfmMap, spans
 from .spill import CHUNK, chunks, frozen, release, spilled
 
 _MIN_DEPTH = 1e-6
@@ -428,9 +428,7 @@ def _candidates(chunks: _Chunks, planes: np.ndarray) -> np.ndarray | None:
     if visible.all():
         return None
     ids = np.flatnonzero(visible)
-    starts, lengths = chunks.bounds[ids], np.diff(chunks.bounds)[ids]
-    firsts = np.cumsum(lengths) - lengths
-    positions = np.arange(int(lengths.sum())) + np.repeat(starts - firsts, lengths)
+    positions = spans(chunks.bounds[ids], np.diff(chunks.bounds)[ids])
     return np.concatenate([positions, np.arange(chunks.bounds[-1], len(chunks.order))])
 
 

@@ -359,7 +359,13 @@ def _runs(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return order, starts, ordered[starts]
 
 
-def _dense_index(ids: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def spans(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The indices of the ranges [start, start + length), concatenated (CSR rows' elements)."""
+    firsts = np.cumsum(lengths) - lengths
+    return np.arange(int(lengths.sum())) + np.repeat(starts - firsts, lengths)
+
+
+def dense_index(ids: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Position of each of `values` in the sorted `ids`, and whether it is there at all."""
     if not len(ids):
         return np.zeros(len(values), np.int64), np.zeros(len(values), bool)
@@ -377,7 +383,7 @@ def _image_tops(
     for part in chunks(len(image_of)):
         ids = image_of[part]
         valid = ids >= 0
-        dense, found = _dense_index(known, ids[valid])
+        dense, found = dense_index(known, ids[valid])
         if not found.all():
             image_id = int(ids[valid][~found][0])
             raise InputError(path, f"a track refers to image_id {image_id}, absent from the model")
@@ -400,7 +406,7 @@ def _group_by_image(
     grouped = spilled(int(begin[-1]), np.int64)
     for part in chunks(len(image_of)):
         chunk = image_of[part]
-        dense, inside = _dense_index(ids, chunk)  # ids are >= 0: an empty track (-1) is out
+        dense, inside = dense_index(ids, chunk)  # ids are >= 0: an empty track (-1) is out
         rows = np.flatnonzero(inside)
         order, starts, values = _runs(dense[rows])
         if len(values):

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pycolmap
 
+from sfmaudit.keypoints import angular_error_deg
 from sfmaudit.multiview import (
     ViewGuess,
     jacobians,
@@ -98,8 +99,7 @@ def test_another_view_sure_of_an_orientation_turns_a_view_that_is_not():
     # Alone the other view cannot fix a tilt along this view's ray; the bins it allows must
     # hold the true angle: the best bin within two bins of it for most points.
     best = scores.argmax(1) * 2 * np.pi / BINS
-    error = np.abs((best - truth + np.pi) % (2 * np.pi) - np.pi)
-    assert np.median(error) < np.radians(20)
+    assert np.median(angular_error_deg(best, truth)) < 20
     np.testing.assert_allclose(pooled_orientation(own, []), flat)  # alone: unchanged
 
 
@@ -121,7 +121,7 @@ def test_two_other_views_fix_the_orientation_to_a_bin():
             lp = _peaked(angle, 10.0)
         guesses.append(_guess(np.arange(n), lp, xyz, camera, pose))
     best = pooled_orientation(guesses[0], guesses[1:]).argmax(1) * 2 * np.pi / BINS
-    error = np.degrees(np.abs((best - truth + np.pi) % (2 * np.pi) - np.pi))
+    error = angular_error_deg(best, truth)
     # A direction near this view's ray has an angle here that barely any tilt pins down.
     ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
     clear = np.abs((ray * direction).sum(1)) < np.cos(np.radians(30))

@@ -26,6 +26,8 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
+from ..keypoints import angular_error_deg
+
 BINS = 36
 NEIGHBOURS = 16
 HARMONICS = 8
@@ -165,12 +167,6 @@ def soft_target(angle: torch.Tensor) -> torch.Tensor:
     target.scatter_(1, lo[:, None], (1 - frac)[:, None])
     target.scatter_add_(1, ((lo + 1) % BINS)[:, None], frac[:, None])
     return target
-
-
-def angular_error_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """Absolute angular difference in degrees, in [0, 180]."""
-    d = np.abs((pred - true + np.pi) % (2 * np.pi) - np.pi)
-    return np.degrees(d)
 
 
 # ---------------------------------------------------------------- data
